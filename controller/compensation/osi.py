@@ -11,6 +11,7 @@ import math
 from typing import Any
 
 import numpy as np
+from scipy import signal
 
 from controller.compensation._discrete import SosFilter
 from controller.compensation.base import Compensator, _InputGuard
@@ -81,6 +82,12 @@ class OsiParams:
                                           "mode (default rig: ~94 Hz, fed back into the target through "
                                           "the specimen force) 20-40 Hz stops b*omega amplifying it; "
                                           "it costs lag elsewhere (docs/osi.md)")
+    velocity_notch_hz: float = param(0.0, unit="Hz", ge=0.0, le=500.0,
+                                     doc="notch on the target velocity v before it enters the regressor "
+                                         "(0 = off): centred on a rig's lightly damped hydraulic mode it "
+                                         "breaks the loop through the specimen force with far less "
+                                         "low-frequency lag than velocity_filter_hz")
+    velocity_notch_q: float = param(1.0, gt=0.0, le=100.0, doc="quality factor of the velocity notch")
     max_reengage: int = param(3, ge=0, le=1000,
                               doc="re-engagements allowed after fallbacks; after that the "
                                   "compensator stays uncompensated (healthy = 0)")
@@ -93,6 +100,12 @@ def _butter2_lowpass_sos(cutoff_hz: float, dt_s: float) -> np.ndarray:
     norm = 1.0 / (1.0 + q * k + k * k)
     b0 = k * k * norm
     return np.array([[b0, 2.0 * b0, b0, 1.0, 2.0 * (k * k - 1.0) * norm, (1.0 - q * k + k * k) * norm]])
+
+
+def velocity_notch_sos(notch_hz: float, q: float, dt_s: float) -> np.ndarray:
+    """One SOS row of a 2nd-order IIR notch (scipy.signal.iirnotch): unit gain at DC, zero at notch_hz."""
+    b, a = signal.iirnotch(notch_hz, q, fs=1.0 / dt_s)
+    return signal.tf2sos(b, a)
 
 
 class OnlineSystemIdentification(Compensator):
@@ -177,6 +190,13 @@ class OnlineSystemIdentification(Compensator):
                                   f"got {p.velocity_filter_hz:g}", key="velocity_filter_hz",
                                   source="compensator 'osi'")
             self._vfilt = SosFilter(_butter2_lowpass_sos(p.velocity_filter_hz, self.dt_s))
+        self._vnotch = None
+        if p.velocity_notch_hz > 0.0:
+            if not p.velocity_notch_hz < 0.5 / self.dt_s:
+                raise ConfigError(f"expected velocity_notch_hz < the Nyquist frequency {0.5 / self.dt_s:g} Hz, "
+                                  f"got {p.velocity_notch_hz:g}", key="velocity_notch_hz",
+                                  source="compensator 'osi'")
+            self._vnotch = SosFilter(velocity_notch_sos(p.velocity_notch_hz, p.velocity_notch_q, self.dt_s))
         self.reset()
 
     # ------------------------------------------------------------------ lifecycle
@@ -189,6 +209,8 @@ class OnlineSystemIdentification(Compensator):
         self._guard.reset()
         if self._vfilt is not None:
             self._vfilt.reset()
+        if self._vnotch is not None:
+            self._vnotch.reset()
         self._restart_identification()
         self._state = _ENGAGED
         self._frozen_zero = True
@@ -229,6 +251,8 @@ class OnlineSystemIdentification(Compensator):
         v = (u_c - self._prev_target_m) / self.dt_s if n > 0 else 0.0
         if self._vfilt is not None:
             v = self._vfilt.step(v)
+        if self._vnotch is not None:
+            v = self._vnotch.step(v)
         self._prev_target_m = u_c
         pos = n % L + L  # index of sample n in the doubled buffer (second copy)
         hist = self._hist

@@ -230,3 +230,44 @@ def test_velocity_filter_is_a_2nd_order_butterworth_and_checked():
     with pytest.raises(ConfigError, match="velocity_filter_hz"):
         create("osi", DT_S, {"velocity_filter_hz": 600.0})  # above Nyquist (500 Hz)
 
+
+
+def test_velocity_notch_is_scipys_iirnotch_and_checked():
+    from scipy import signal
+
+    from controller.compensation.osi import velocity_notch_sos
+
+    b, a = signal.iirnotch(96.0, 1.0, fs=1 / DT_S)
+    sos = velocity_notch_sos(96.0, 1.0, DT_S)
+    w, h = signal.sosfreqz(sos, worN=[3.0, 96.0], fs=1 / DT_S)
+    _, h_ref = signal.freqz(b, a, worN=[3.0, 96.0], fs=1 / DT_S)
+    np.testing.assert_allclose(h, h_ref, rtol=1e-10, atol=1e-12)
+    # zero at the notch; at a structural 3 Hz almost no gain or phase change (what makes it better than
+    # a 20 Hz low-pass in the hybrid loop): |H| within 0.1 %, phase within 2 degrees (= 1.9 ms at 3 Hz)
+    assert abs(h[1]) < 1e-9
+    assert abs(abs(h[0]) - 1.0) < 1e-3 and abs(np.angle(h[0], deg=True)) < 2.0
+    with pytest.raises(ConfigError, match="velocity_notch_hz"):
+        create("osi", DT_S, {"velocity_notch_hz": 500.0})  # at Nyquist
+    with pytest.raises(ConfigError, match="velocity_notch_q"):
+        create("osi", DT_S, {"velocity_notch_hz": 96.0, "velocity_notch_q": 0.0})
+
+
+def test_velocity_notch_removes_a_96_hz_component_from_the_regressor():
+    t = np.arange(4000) * DT_S
+    target = 0.005 * np.sin(2 * np.pi * 2.0 * t) + 2e-6 * np.sin(2 * np.pi * 96.0 * t)
+    rows = {}
+    for notch in (0.0, 96.0):
+        comp = create("osi", DT_S, {"velocity_notch_hz": notch})
+        v = []
+        for x in target:
+            comp.step(float(x), float(x))
+            v.append(comp._hist[comp._n % comp._L + comp._L - 1, 1])  # row just stored: v*K*dt/A
+        rows[notch] = np.asarray(v[1000:])
+    spectrum = {k: np.abs(np.fft.rfft(r)) for k, r in rows.items()}
+    f = np.fft.rfftfreq(len(rows[0.0]), DT_S)
+    i96 = int(np.argmin(np.abs(f - 96.0)))
+    i2 = int(np.argmin(np.abs(f - 2.0)))
+    # the 96 Hz line (gain b*omega = 603 times larger in v than in x) is cut by more than 40 dB,
+    # the 2 Hz line kept within 1 %
+    assert spectrum[96.0][i96] < 0.01 * spectrum[0.0][i96]
+    assert abs(spectrum[96.0][i2] / spectrum[0.0][i2] - 1.0) < 0.01
