@@ -371,7 +371,7 @@ class ControlLoop:
             target = fixed_target
             command = fixed_target
         self._last_target = target
-        valve = self.law.step(command, x_m) if math.isfinite(x_m) else 0.0
+        valve = self.law.step(command, x_m, f_n) if math.isfinite(x_m) else 0.0
         # 2. safety (after the numbers exist, so non-finite results are caught before sending)
         late = (not self.lockstep) and lateness_ns > self.cfg.safety.late_fraction * self._clock.period_ns
         verdict = self.safety.check(
@@ -432,7 +432,7 @@ class ControlLoop:
                     self._drain()
                     clock.wait()
                 x = self.fb_disp_m
-                valve = self.law.step(hold_at, x) if math.isfinite(x) else 0.0
+                valve = self.law.step(hold_at, x, self.fb_force_n) if math.isfinite(x) else 0.0
                 self._cycle_io(valve, active=True)
         self._release(REQ_HOLD)
         self._release(REQ_STOP)

@@ -28,7 +28,7 @@ from controller.tomlconfig import param
 LAWS = ("pid", "mcs_pid", "direct")
 
 #: Keys of :meth:`DisplacementLaw.diagnostics`, always all present (0.0 where a part is absent).
-DIAGNOSTIC_KEYS = ("u_pid_v", "u_mcs_v", "K", "K_vel", "K_R", "saturated")
+DIAGNOSTIC_KEYS = ("u_pid_v", "u_mcs_v", "K", "K_vel", "K_R", "saturated", "dp_gain")
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,45 @@ class McsConfig:
 
 
 @dataclass(frozen=True)
+class DeltaPConfig:
+    """Load-pressure ("delta-P") compensation of the valve command (TOML table ``[control.delta_p]``).
+
+    A critically centred servo valve meters flow through a land whose pressure drop depends on the
+    load: with load pressure p_L = F/A and Δp_s = p_s − p_r, the flow gain is √(1 − p_L/Δp_s) of the
+    unloaded one when the spool opens towards the loaded chamber (extending against a compressive
+    load) and √(1 + p_L/Δp_s) the other way. Under an 18 kN specimen force on the default rig (p_L
+    9 MPa) the loop gain therefore changes by −25 % / +20 % with the direction of motion, and the
+    tracking error in a record's strong phase is that nonlinearity, which no linear compensator
+    removes. Dividing the command by the same square root (what commercial servo controllers call
+    delta-P compensation) restores the unloaded gain; F is the load-cell force of the same cycle.
+    """
+
+    enabled: bool = param(False, doc="divide the valve command by the valve's load-pressure gain factor")
+    piston_area_m2: float = param(2.0e-3, unit="m^2", gt=0.0, doc="piston area A (p_L = F/A)")
+    supply_pressure_pa: float = param(21.0e6, unit="Pa", gt=0.0, doc="supply pressure p_s")
+    return_pressure_pa: float = param(0.3e6, unit="Pa", ge=0.0, doc="return pressure p_r")
+    force_sign: int = param(1, choices=(1, -1),
+                            doc="+1 if a positive load-cell force needs a positive load pressure (the "
+                                "rig simulator's convention: extending against the specimen)")
+    min_ratio: float = param(0.1, gt=0.0, le=1.0,
+                             doc="floor of 1 ∓ p_L/Δp_s, so the command is amplified at most "
+                                 "1/√min_ratio (near the stall force the correction would diverge)")
+
+    def validate(self) -> None:
+        if not self.supply_pressure_pa > self.return_pressure_pa:
+            raise ConfigError(f"expected supply_pressure_pa > return_pressure_pa, got "
+                              f"{self.supply_pressure_pa:g} <= {self.return_pressure_pa:g} Pa",
+                              key="supply_pressure_pa")
+
+
+def delta_p_gain(valve_v: float, force_n: float, cfg: DeltaPConfig) -> float:
+    """1/√(1 − sgn(u)·p_L/Δp_s) for a command u and load-cell force F (p_L = sign·F/A), floored."""
+    p_load = cfg.force_sign * force_n / cfg.piston_area_m2
+    ratio = 1.0 - math.copysign(1.0, valve_v) * p_load / (cfg.supply_pressure_pa - cfg.return_pressure_pa)
+    return 1.0 / math.sqrt(max(ratio, cfg.min_ratio))
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     """The displacement-control law and its parameters (TOML table ``[control]``)."""
 
@@ -77,9 +116,13 @@ class ControlConfig:
     output_limit_v: float = param(10.0, unit="V", gt=0.0, le=10.0, doc="valve command limit ±")
     pid: PidConfig = dataclasses.field(default_factory=PidConfig)
     mcs: McsConfig = dataclasses.field(default_factory=McsConfig)
+    delta_p: DeltaPConfig = dataclasses.field(default_factory=DeltaPConfig)
 
     def validate(self) -> None:
         """Cross-field rules (raise :class:`ConfigError` naming the key)."""
+        if self.law == "direct" and self.delta_p.enabled:
+            raise ConfigError("delta_p compensation needs a valve command (law 'pid' or 'mcs_pid'); law "
+                              "'direct' drives a plant with its own inner loop", key="delta_p.enabled")
         m = self.mcs
         if m.model_order == 2 and m.velocity_weight_s is not None:
             cv_min = 1.0 / (2.0 * m.model_damping * 2.0 * math.pi * m.model_frequency_hz)
@@ -109,6 +152,11 @@ class DisplacementLaw:
         mcs_pid:  u = sat(u_PID(r, x) + K(k) x + K_R(k) r)        (MCS: see controller.control.mcs)
         direct:   u = sat(r)
 
+    With ``[control.delta_p] enabled``, the valve command of ``pid``/``mcs_pid`` is then divided by the
+    valve's load-pressure gain factor: u ← sat(u / √(1 − sgn(u) p_L/Δp_s)), p_L from the load-cell
+    force of the cycle (:func:`delta_p_gain`). The PID's anti-windup sees the command before this
+    factor; with the P law there is no integrator to wind up.
+
     Anti-windup in ``mcs_pid``: the PID gets the MCS part as feedforward, so it saturates and clamps
     its integrator on the total in the same cycle; the MCS gets the sign of the previous cycle's
     saturation and freezes its integral adaptation in that direction (one period late, because the
@@ -123,6 +171,7 @@ class DisplacementLaw:
         self.law = config.law
         self._g = config.transducer_gain_v_per_m
         self._lim = config.output_limit_v
+        self._dp = config.delta_p if config.delta_p.enabled else None
         p = config.pid
         try:
             self.pid = None if config.law == "direct" else PID(
@@ -153,13 +202,15 @@ class DisplacementLaw:
         self._sat = 0
         self._u_pid = 0.0
         self._u_mcs = 0.0
+        self._dp_gain = 1.0
         self.valve_v = 0.0
 
-    def step(self, command_m: float, measured_m: float) -> float:
+    def step(self, command_m: float, measured_m: float, force_n: float = 0.0) -> float:
         """One period: return the saturated valve command [V].
 
-        Inputs must be finite: the loop's safety checks reject NaN feedback before the law (a NaN
-        would otherwise reach the valve and stay in the integral and adaptive states).
+        Displacements must be finite: the loop's safety checks reject NaN feedback before the law (a
+        NaN would otherwise reach the valve and stay in the integral and adaptive states). A
+        non-finite ``force_n`` only switches the delta-P factor off for that cycle.
         """
         if self.law == "direct":
             v = self._g * command_m
@@ -176,6 +227,12 @@ class DisplacementLaw:
         self._sat = self.pid.saturation_sign
         self._u_pid = self.pid.u_pid_v
         self._u_mcs = u_mcs
+        if self._dp is not None:
+            gain = delta_p_gain(u, force_n, self._dp) if math.isfinite(force_n) else 1.0
+            self._dp_gain = gain
+            lim = self._lim
+            u *= gain
+            u = lim if u > lim else (-lim if u < -lim else u)
         self.valve_v = u
         return u
 
@@ -189,4 +246,5 @@ class DisplacementLaw:
             "K_vel": mcs.K_vel if mcs is not None else 0.0,
             "K_R": mcs.K_R if mcs is not None else 0.0,
             "saturated": float(self._sat),
+            "dp_gain": self._dp_gain,
         }
