@@ -543,10 +543,16 @@ def _setup_line(run: RunData) -> str:
         bits.append(f"{_fmt(float(test['rate_hz']))} Hz")
     if test.get("clock"):
         bits.append(f"clock {test['clock']}")
-    if cfg.get("control", {}).get("law"):
-        bits.append(f"control {cfg['control']['law']}")
-    if cfg.get("compensation", {}).get("name"):
-        bits.append(f"compensation {cfg['compensation']['name']}")
+    control = cfg.get("control", {})
+    if control.get("law"):
+        dp = control.get("delta_p", {})
+        bits.append(f"control {control['law']}" + (" with delta-P compensation" if dp.get("enabled") else ""))
+    comp = cfg.get("compensation", {})
+    if comp.get("name"):
+        # the parameters the test set (config.toml keeps only those; the rest are the registered defaults)
+        params = comp.get("params") or {}
+        given = ", ".join(f"{k} {_fmt(v)}" for k, v in params.items())
+        bits.append(f"compensation {comp['name']}" + (f" ({given})" if given else ""))
     if run.telemetry is not None:
         bits.append(f"{run.telemetry.size} cycles recorded")
     return " · ".join(html.escape(b) for b in bits)

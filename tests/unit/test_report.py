@@ -240,3 +240,19 @@ def test_thinning_keeps_the_peak():
     assert yy.size <= MAX_POINTS
     assert yy.max() == 5.0 and yy.min() == -3.0
     assert np.all(np.diff(tt) >= 0)  # still a time series
+
+
+def test_setup_line_names_the_loop_options_and_the_given_compensator_parameters(tmp_path):
+    from controller.report import _setup_line, load_run
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.toml").write_text(
+        '[test]\nkind = "hybrid"\nrate_hz = 1000.0\n[control]\nlaw = "pid"\n[control.delta_p]\nenabled = true\n'
+        '[compensation]\nname = "osi"\n[compensation.params]\nk_lag = 10\nvelocity_notch_hz = 96.0\n')
+    line = _setup_line(load_run(run_dir))
+    assert "control pid with delta-P compensation" in line
+    assert "compensation osi (k_lag 10, velocity_notch_hz 96)" in line
+    (run_dir / "config.toml").write_text('[control]\nlaw = "pid"\n[compensation]\nname = "none"\n')
+    line = _setup_line(load_run(run_dir))
+    assert "delta-P" not in line and "compensation none" in line and "(" not in line
