@@ -27,7 +27,9 @@ compensation, the scenario's rig, control law and rate) is made first; the fixed
 ``ats``) get the delay it identifies *at the scenario's frequencies* (the band delays weighted by the
 target's power spectrum), and ``model_based`` gets the fitted 3-pole model. OSI gets what its own
 rule asks for: ``k_lag`` = the smallest K with K·dt >= the largest identified lag in the target's
-frequency band (seed Eq. 3); it still starts from θ = 0. Parameters given in a compensator spec or
+frequency band (seed Eq. 3), and the same value as its identification delay ``id_delay``, so that
+``osi:k_lag=2`` updates every 2 sub-steps with a target that has waited for the lag; it still
+starts from θ = 0. Parameters given in a compensator spec or
 in ``[compare.params.NAME]`` always win over identified ones.
 """
 from __future__ import annotations
@@ -384,7 +386,10 @@ def anchor_params(name: str, identified: Mapping[str, Any] | None) -> dict[str, 
     if name == "model_based" and identified.get("model_based_params"):
         return dict(identified["model_based_params"])
     if name == "osi" and identified.get("osi_k_lag"):
-        return {"k_lag": int(identified["osi_k_lag"])}
+        # seed Eq. 3 for the update interval and for the identification delay: a spec that sets a
+        # shorter k_lag (e.g. osi:k_lag=2) keeps the identification delay the lag asks for
+        k = int(identified["osi_k_lag"])
+        return {"k_lag": k, "id_delay": k}
     return {}
 
 

@@ -27,6 +27,11 @@ class OsiParams:
     k_lag: int = param(16, ge=1, le=1000,
                        doc="update interval K in sub-steps; K*dt must be >= the largest actuator lag "
                            "(seed Eq. 3)")
+    id_delay: int = param(0, ge=0, le=1000,
+                          doc="identification delay D in sub-steps (0 = k_lag): the regression target "
+                              "is y = delta_u(n-D) + e(n), paired with phi(n-D). Seed Eq. 3's rule, "
+                              "D*dt >= the actuator lag, then applies to D, and k_lag (update interval "
+                              "and regressor spacing) may be shorter than the lag (docs/osi.md)")
     n_u: int = param(6, ge=1, le=20, doc="model order n_u: 3*n_u parameters (seed Eqs. 6-7)")
     forgetting_factor: float = param(0.98, gt=0.0, le=1.0,
                                      doc="RLS forgetting factor lambda per update (seed: 0.96-0.99); "
@@ -128,10 +133,13 @@ class OnlineSystemIdentification(Compensator):
       θ = (1 − jj/K) θ_{ii−1} + (jj/K) θ_ii, jj = 1..K sub-steps after update ii.
     * θ is updated once every K sub-steps by recursive pseudo-linear regression (Ljung 1999) with
       forgetting factor λ. Regression target (not spelled out in the seed; DESIGN §6 reading): the
-      command applied at n−K has reached the actuator by n, so the ideal compensation of sample n−K
-      is known at n as y = Δu*(n−K) = Δu(n−K) + e(n), paired with φ(n−K):
+      command applied at n−D has reached the actuator by n, so the ideal compensation of sample n−D
+      is known at n as y = Δu*(n−D) = Δu(n−D) + e(n), paired with φ(n−D):
 
-          ε = y − φ(n−K)ᵀθ,  g = Pφ/(λ + φᵀPφ),  θ ← θ + g ε,  P ← (P − g φᵀP)/λ.
+          ε = y − φ(n−D)ᵀθ,  g = Pφ/(λ + φᵀPφ),  θ ← θ + g ε,  P ← (P − g φᵀP)/λ.
+
+      D = ``id_delay`` (default K: DESIGN §6's reading). Seed Eq. 3 (K·dt ≥ lag) is what makes the
+      target right; with ``id_delay`` set, it is D that must cover the lag and K can be shorter.
 
     Safeguards (not in the seed): regressors scaled to O(1) by ``disp_scale_m``; trace(P) limited;
     updates gated on excitation; |Δu| ≤ ``du_max_m``; a health monitor (non-finite or large θ, or
@@ -163,10 +171,14 @@ class OnlineSystemIdentification(Compensator):
         self._A = float(p.disp_scale_m)
         self._vscale = self._K * self.dt_s / self._A  # v -> scaled regressor
         self._trace_max = float(p.trace_max)
-        self._du_vel = p.du_vel_factor * self._K * self.dt_s
+        # D: how long a sample waits for the residual that judges it; the lag it must cover is
+        # max(K, D) sub-steps (the bound on delta_u and the health threshold scale with it)
+        self._D = int(p.id_delay) or self._K
+        self._lead_s = max(self._K, self._D) * self.dt_s
+        self._du_vel = p.du_vel_factor * self._lead_s
         self._floor2 = (p.norm_floor_m / self._A) ** 2
         # ring buffer of rows [-du/A, v*K*dt/A, e/A], doubled so every window is one strided view
-        self._L = (self._nu + 1) * self._K + 1
+        self._L = self._D + self._nu * self._K + 1
         self._hist = np.zeros((2 * self._L, 3))
         self._theta_prev = np.zeros((self._nu, 3))
         self._theta = np.zeros((self._nu, 3))
@@ -247,7 +259,7 @@ class OnlineSystemIdentification(Compensator):
             self._last_e_m = e
         else:  # missing measurement: hold e, no identification from windows that contain it
             e = self._last_e_m
-            self._skip_until = n + (self._nu + 1) * K + 1
+            self._skip_until = n + self._D + self._nu * K + 1
         v = (u_c - self._prev_target_m) / self.dt_s if n > 0 else 0.0
         if self._vfilt is not None:
             v = self._vfilt.step(v)
@@ -259,7 +271,7 @@ class OnlineSystemIdentification(Compensator):
 
         # running health statistics and target peak
         self._ms_e += self._a_h * (e * e - self._ms_e)
-        vk = v * K * self.dt_s
+        vk = v * self._lead_s
         self._ms_unc += self._a_h * (vk * vk - self._ms_unc)
         self._peak_m = max(abs(u_c), self._peak_m * self._peak_decay)
         self._vpeak = max(abs(v), self._vpeak * self._peak_decay)
@@ -326,7 +338,7 @@ class OnlineSystemIdentification(Compensator):
             self._dtheta[:] = 0.0
 
     def _update(self, pos: int, e: float, n: int) -> None:
-        """Recursive pseudo-linear regression step with target y = Δu(n−K) + e(n), regressor φ(n−K)."""
+        """Recursive pseudo-linear regression step with target y = Δu(n−D) + e(n), regressor φ(n−D)."""
         p = self.params
         K, nu = self._K, self._nu
         hist = self._hist
@@ -337,7 +349,8 @@ class OnlineSystemIdentification(Compensator):
         if self._state != _ENGAGED or n < self._skip_until:
             self._gated = 1.0
             return
-        phi_win = hist[pos - (nu + 1) * K: pos - 2 * K + 1: K]
+        D = self._D
+        phi_win = hist[pos - D - nu * K: pos - D - K + 1: K]
         vmax = float(np.max(np.abs(phi_win[:, 1]))) / self._vscale
         if vmax < p.gate_vel_m_per_s or self._peak_m < p.gate_disp_m:
             self._gated = 1.0
@@ -345,7 +358,7 @@ class OnlineSystemIdentification(Compensator):
         self._gated = 0.0
         phi = self._phi_upd
         phi.reshape(nu, 3)[:] = phi_win
-        y = -hist[pos - K, 0] + e / self._A  # (du(n-K) + e(n)) / A
+        y = -hist[pos - D, 0] + e / self._A  # (du(n-D) + e(n)) / A
         # normalized regression: weight 1/s^2 per equation (theta keeps its meaning)
         vgrp = phi_win[:, 1]
         s_norm = math.sqrt(float(np.dot(vgrp, vgrp)) + self._floor2)

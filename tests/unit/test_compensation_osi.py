@@ -271,3 +271,27 @@ def test_velocity_notch_removes_a_96_hz_component_from_the_regressor():
     # the 2 Hz line kept within 1 %
     assert spectrum[96.0][i96] < 0.01 * spectrum[0.0][i96]
     assert abs(spectrum[96.0][i2] / spectrum[0.0][i2] - 1.0) < 0.01
+
+
+def test_id_delay_zero_is_k_lag_exactly(targets):
+    x_t = targets[0][:6000]
+    _, cmd_default, _ = _run("osi", {"k_lag": 16}, x_t, noise_m=5e-6)
+    _, cmd_explicit, _ = _run("osi", {"k_lag": 16, "id_delay": 16}, x_t, noise_m=5e-6)
+    np.testing.assert_array_equal(cmd_default, cmd_explicit)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_short_update_interval_with_identification_delay_beats_k_at_the_lag(targets, seed):
+    # K = 2 (updates every 2 sub-steps, regressor lags 2..12 ms) with the regression target paired at
+    # D = 15 >= the 14.5 ms plant delay (seed Eq. 3 applied to D): the model predicts K + lag ahead
+    # instead of 2 x lag, so it must track at least as well as K = 16 and identify the same lead.
+    # Without the lead bound scaled by max(K, D) it would be clipped to 2 * 2 ms * |v|, far short.
+    x_t = targets[seed]
+    comp, _, pos = _run("osi", {"k_lag": 2, "id_delay": 15}, x_t, noise_m=5e-6, seed=seed)
+    _, _, pos_k16 = _run("osi", {"k_lag": 16}, x_t, noise_m=5e-6, seed=seed)
+    j2 = j2_percent(pos[STEADY], x_t[STEADY])
+    assert j2 <= j2_percent(pos_k16[STEADY], x_t[STEADY])
+    assert abs(tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)) <= 1e-3
+    diag = comp.diagnostics()
+    assert diag["healthy"] == 1.0 and diag["fallbacks"] == 0.0
+    assert diag["est_delay_s"] == pytest.approx(PLANT_DELAY_S, abs=1e-3)
