@@ -24,9 +24,10 @@ from tests.conftest import program
 
 pytestmark = pytest.mark.integration
 
-#: the issue's three (k_lag, n_u, lambda) settings in the seed's ranges
-OSI_SETTINGS = ("osi:k_lag=16:n_u=6:lambda=0.98", "osi:k_lag=16:n_u=3:lambda=0.96",
-                "osi:k_lag=24:n_u=4:lambda=0.99")
+#: three (k_lag, n_u, lambda) settings in the seed's ranges (docs/benchmarks.md "Robustness"): the
+#: seed's own, and the short update interval with the identification delay of this rig's 14.5 ms lag
+OSI_SETTINGS = ("osi:k_lag=16:n_u=6:lambda=0.98", "osi:k_lag=2:id_delay=15:n_u=6:lambda=0.98",
+                "osi:k_lag=2:id_delay=15:n_u=3:lambda=0.96")
 
 SHORT_SDOF = """
 [compare]
