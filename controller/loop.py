@@ -111,6 +111,7 @@ class ControlLoop:
         self.lockstep = cfg.test.clock == "lockstep"
         self.law = DisplacementLaw(cfg.control, self.dt_s)
         self.comp = create_compensator(cfg.compensation.name, self.dt_s, cfg.compensation.params)
+        self._stale_is_missing = bool(getattr(self.comp, "STALE_MEASUREMENT_IS_MISSING", False))
         self.safety = sf.SafetyMonitor(cfg.safety, self.dt_s)
         self._law_keys = tuple(LAW_DIAGNOSTIC_KEYS)  # the run folder schema uses the same order
         self._comp_keys = tuple(self.comp.DIAGNOSTIC_KEYS)
@@ -366,7 +367,8 @@ class ControlLoop:
         running = state == sf.RUNNING
         if running:
             target = self.source.target_m(j)
-            command = self.comp.step(target, x_m)
+            stale = not (fb_new or self.lockstep)
+            command = self.comp.step(target, math.nan if stale and self._stale_is_missing else x_m)
         else:
             target = fixed_target
             command = fixed_target

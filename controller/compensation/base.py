@@ -54,6 +54,11 @@ class Compensator(ABC):
     Params: ClassVar[type] = NoParams
     #: The fixed diagnostic keys, in order (one telemetry column each).
     DIAGNOSTIC_KEYS: ClassVar[tuple[str, ...]] = ("delta_u_m", "healthy")
+    #: True: in real time, a cycle without a new feedback frame passes ``measured_m = NaN`` (the
+    #: measurement of this sample is missing) instead of repeating the last value. For compensators
+    #: that identify from the timing of the residual (OSI): a repeated sample is a one-sample lag
+    #: jump they would learn from. False (default): they get the last measured value.
+    STALE_MEASUREMENT_IS_MISSING: ClassVar[bool] = False
 
     def __init__(self, dt_s: float, **params: Any) -> None:
         if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) or not math.isfinite(dt_s) \

@@ -153,6 +153,9 @@ class OnlineSystemIdentification(Compensator):
 
     name = "osi"
     Params = OsiParams
+    # a stale (repeated) measurement in real time is a one-sample jump of the lag in e(n): treat it as
+    # missing (e held, no identification from windows that contain it)
+    STALE_MEASUREMENT_IS_MISSING = True
     DIAGNOSTIC_KEYS = ("delta_u_m", "healthy", "gain", "theta_norm", "cov_trace", "est_delay_s",
                        "rms_e_m", "rms_e_uncomp_m", "updates", "gated", "fallbacks", "nan_inputs")
 

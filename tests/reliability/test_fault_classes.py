@@ -182,3 +182,20 @@ def test_stuck_sensor_trips_the_force_limit(hub_port, tmp_path):
     assert 30e3 < abs(tel["force_n"][abort]) < 40e3
     assert rig["first_fault"] == "NONE"
     assert_valve_null(rig)
+
+
+def test_osi_sees_a_cycle_without_new_feedback_as_a_missing_measurement(hub_port, tmp_path):
+    """In real time a cycle without a new RIG_Feedback frame repeats the last measurement for the
+    law and the safety checks, but OSI (STALE_MEASUREMENT_IS_MISSING) gets NaN for it: a repeated
+    sample is a one-sample lag jump it must not identify from. Its nan_inputs counter then equals
+    the RUNNING cycles without new feedback."""
+    run = two_process_run(tmp_path, rig_args=_fault_args("drop:at=1.5,duration=0.005", "drop:at=2.5,duration=0.005"),
+                          retry_if=_spoiled(None))
+    m = run.metrics
+    assert m is not None, run.ctl_stderr
+    assert m["final_state"] == "DONE", (m.get("abort_detail"), run.ctl_stderr[-2000:])
+    tel = run.telemetry()
+    running = tel["state"] == tel["state"][len(tel) // 2]
+    stale = int(np.sum(running & (tel["feedback_new"] == 0)))
+    assert stale >= 8  # two 5 ms bursts at least, plus whatever the machine added
+    assert int(tel["comp_nan_inputs"][running][-1]) == stale
