@@ -162,7 +162,9 @@ def parse_at2(lines: Iterable[str], *, source: str = "<AT2>", name: str | None =
     if count != npts:
         raise RecordError(f"{source}, line {last_line}: expected NPTS = {npts} values, got {count}")
     title = lines[1].strip()
-    return GroundMotion(values * G_M_PER_S2, dt_s, start_s=0.0,
+    with np.errstate(over="ignore"):  # a value beyond 1.8e308/9.81 becomes inf: GroundMotion names it
+        acc = values * G_M_PER_S2
+    return GroundMotion(acc, dt_s, start_s=0.0,
                         name=name if name is not None else title, source=source)
 
 
@@ -219,7 +221,9 @@ def parse_two_column(lines: Iterable[str], *, units: str = "g", source: str = "<
         raise RecordError(f"{source}, line {line_nos[i + 1]}: non-uniform time step: expected "
                           f"{typical:.6g} s, got {steps[i]:.6g} s")
     dt_s = (t_arr[-1] - t_arr[0]) / (t_arr.size - 1)
-    return GroundMotion(np.asarray(accs) * factor, dt_s, start_s=float(t_arr[0]), name=name,
+    with np.errstate(over="ignore"):  # an overflow becomes inf, which GroundMotion reports by index
+        acc = np.asarray(accs) * factor
+    return GroundMotion(acc, dt_s, start_s=float(t_arr[0]), name=name,
                         source=source)
 
 
