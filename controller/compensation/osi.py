@@ -198,21 +198,21 @@ class OnlineSystemIdentification(Compensator):
         self._grace_steps = int(math.ceil(p.health_window_s / self.dt_s))
         self._reengage_steps = int(math.ceil(p.reengage_s / self.dt_s))
         self._guard = _InputGuard()
-        self._vfilt = None
-        if p.velocity_filter_hz > 0.0:
-            if not p.velocity_filter_hz < 0.5 / self.dt_s:
-                raise ConfigError(f"expected velocity_filter_hz < the Nyquist frequency {0.5 / self.dt_s:g} Hz, "
-                                  f"got {p.velocity_filter_hz:g}", key="velocity_filter_hz",
-                                  source="compensator 'osi'")
-            self._vfilt = SosFilter(_butter2_lowpass_sos(p.velocity_filter_hz, self.dt_s))
-        self._vnotch = None
-        if p.velocity_notch_hz > 0.0:
-            if not p.velocity_notch_hz < 0.5 / self.dt_s:
-                raise ConfigError(f"expected velocity_notch_hz < the Nyquist frequency {0.5 / self.dt_s:g} Hz, "
-                                  f"got {p.velocity_notch_hz:g}", key="velocity_notch_hz",
-                                  source="compensator 'osi'")
-            self._vnotch = SosFilter(velocity_notch_sos(p.velocity_notch_hz, p.velocity_notch_q, self.dt_s))
+        # optional filters on v before it enters the regressor (None = off)
+        self._vfilt = self._velocity_filter("velocity_filter_hz", p.velocity_filter_hz,
+                                            lambda f: _butter2_lowpass_sos(f, self.dt_s))
+        self._vnotch = self._velocity_filter("velocity_notch_hz", p.velocity_notch_hz,
+                                             lambda f: velocity_notch_sos(f, p.velocity_notch_q, self.dt_s))
         self.reset()
+
+    def _velocity_filter(self, key: str, freq_hz: float, design) -> SosFilter | None:
+        """The filter ``design(freq_hz)`` as a per-sample SOS, None when 0; refused at or above Nyquist."""
+        if freq_hz <= 0.0:
+            return None
+        if not freq_hz < 0.5 / self.dt_s:
+            raise ConfigError(f"expected {key} < the Nyquist frequency {0.5 / self.dt_s:g} Hz, got {freq_hz:g}",
+                              key=key, source="compensator 'osi'")
+        return SosFilter(design(freq_hz))
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
