@@ -112,6 +112,7 @@ class ControlLoop:
         self.law = DisplacementLaw(cfg.control, self.dt_s)
         self.comp = create_compensator(cfg.compensation.name, self.dt_s, cfg.compensation.params)
         self._stale_is_missing = bool(getattr(self.comp, "STALE_MEASUREMENT_IS_MISSING", False))
+        self._echo_wait_s = float(cfg.test.echo_wait_s)
         self.safety = sf.SafetyMonitor(cfg.safety, self.dt_s)
         self._law_keys = tuple(LAW_DIAGNOSTIC_KEYS)  # the run folder schema uses the same order
         self._comp_keys = tuple(self.comp.DIAGNOSTIC_KEYS)
@@ -180,7 +181,9 @@ class ControlLoop:
             self._take(frame)
 
     def _wait_echo(self, timeout_s: float) -> bool:
-        """Lockstep: receive until the feedback answering the last command arrives."""
+        """Receive until the feedback answering the last command arrives or ``timeout_s`` is over.
+
+        Lockstep waits for every echo; real time waits up to ``[test] echo_wait_s`` for a late one."""
         deadline = time.perf_counter_ns() + int(timeout_s * 1e9)
         while True:
             left = deadline - time.perf_counter_ns()
@@ -188,7 +191,7 @@ class ControlLoop:
                 return False
             frame = self.bus.recv(timeout=left * 1e-9)
             if frame is None:
-                return False
+                continue  # a bus may return early without a frame: the deadline decides
             self._take(frame)
             if self.fb_new and self.fb_counter_echo == self._cmd_counter:
                 return True
@@ -356,13 +359,19 @@ class ControlLoop:
         period_ns = 0 if self._last_start_ns is None else t_start - self._last_start_ns
         self._last_start_ns = t_start
         # 1. read
+        t_work = t_start  # compute time is counted from here (not the echo wait)
         if not self.lockstep:
             self._drain()
+            if self._echo_wait_s > 0.0 and self.cycle > 0 and not (
+                    self.fb_new and self.fb_counter_echo == self._cmd_counter):
+                # the answer to the last command is late: a bounded wait beats an older sample
+                self._wait_echo(self._echo_wait_s)
+                t_work = time.perf_counter_ns()
         fb_new = self.fb_new
         self.fb_new = False
         x_m = self.fb_disp_m
         f_n = self.fb_force_n
-        age_s = math.inf if self.fb_ns is None else (t_start - self.fb_ns) * 1e-9
+        age_s = math.inf if self.fb_ns is None else (t_work - self.fb_ns) * 1e-9
         # 3.-5. target, compensation, control
         running = state == sf.RUNNING
         if running:
@@ -383,7 +392,7 @@ class ControlLoop:
             rig_fault=FAULT_NAMES.get(self.rig_first_fault, "?") if self.rig_state == RIG_FAULT else None)
         if verdict is not None and verdict.level == sf.STOP:
             self._record(state, target, command, x_m, f_n, 0.0, age_s, fb_new, period_ns, lateness_ns,
-                         t_start)
+                         t_work)
             return verdict
         if verdict is not None and self.safety.indications.get(verdict.reason, 0) in (1, 10, 100, 1000):
             self._event("indication", reason=verdict.reason, detail=verdict.detail,
@@ -393,7 +402,7 @@ class ControlLoop:
         if running:
             self.source.feedback(j, x_m, f_n)
         # 7. record
-        self._record(state, target, command, x_m, f_n, valve, age_s, fb_new, period_ns, lateness_ns, t_start)
+        self._record(state, target, command, x_m, f_n, valve, age_s, fb_new, period_ns, lateness_ns, t_work)
         if self.lockstep and not self.fb_new:
             return sf.Verdict(sf.STOP, "feedback_timeout", f"no reply to command {self.cycle - 1} in lockstep")
         if self.progress is not None and self.cycle % 100 == 0:
@@ -402,11 +411,11 @@ class ControlLoop:
         return None
 
     def _record(self, state, target, command, x_m, f_n, valve, age_s, fb_new, period_ns, lateness_ns,
-                t_start) -> None:
+                t_work) -> None:
         # one tuple in telemetry.BASE_COLUMNS order, then law_* and comp_* diagnostics
         law = self.law.diagnostics()
         comp = self.comp.diagnostics()
-        compute_us = (time.perf_counter_ns() - t_start) * 1e-3
+        compute_us = (time.perf_counter_ns() - t_work) * 1e-3
         self.run.telemetry.append((
             self.cycle, self.cycle * self.dt_s, sf.STATE_CODE[state], target, command, x_m, f_n, valve,
             age_s if age_s < 1e300 else -1.0, fb_new, period_ns * 1e-3, lateness_ns * 1e-3, self.rig_state,

@@ -52,6 +52,15 @@ class TestSection:
     bitrate_bit_per_s: int = param(1_000_000, unit="bit/s", gt=0,
                                    doc="CAN bitrate, for the bus-load check before anything moves")
     seed: int = param(0, ge=0, doc="seed for everything random on the controller side")
+    echo_wait_s: float = param(0.0, unit="s", ge=0.0, le=0.005,
+                               doc="real time: when the echo of the last command has not arrived at "
+                                   "the start of a cycle, wait up to this long for it (0 = take what "
+                                   "is there); must be under half the period")
+
+    def validate(self) -> None:
+        if self.echo_wait_s > 0.0 and not self.echo_wait_s < 0.5 / self.rate_hz:
+            raise ConfigError(f"expected echo_wait_s < half the period ({0.5 / self.rate_hz:g} s at "
+                              f"{self.rate_hz:g} Hz), got {self.echo_wait_s:g}", key="echo_wait_s")
 
 
 @dataclass(frozen=True)

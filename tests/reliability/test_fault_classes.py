@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from controller.safety import STATE_CODE
-from tests.reliability.conftest import (RIG_RELAXED, assert_folder_intact, assert_valve_null,
+from tests.reliability.conftest import (RELAXED, RIG_RELAXED, assert_folder_intact, assert_valve_null,
                                        environmental_abort, two_process_run)
 
 pytestmark = pytest.mark.reliability
@@ -199,3 +199,28 @@ def test_osi_sees_a_cycle_without_new_feedback_as_a_missing_measurement(hub_port
     stale = int(np.sum(running & (tel["feedback_new"] == 0)))
     assert stale >= 8  # two 5 ms bursts at least, plus whatever the machine added
     assert int(tel["comp_nan_inputs"][running][-1]) == stale
+
+
+@pytest.mark.parametrize("echo_wait_s", [0.0, 0.00045])
+def test_echo_wait_takes_the_answer_to_the_last_command(hub_port, tmp_path, echo_wait_s):
+    """With the feedback delayed by 0.4 ms (round trip ~0.9-1.2 ms on the hub), the reply to command n
+    arrives after command n+1 was sent unless the loop waits for it ([test] echo_wait_s)."""
+    run = two_process_run(tmp_path, rig_args=_fault_args("delay:at=2.0,duration=1.0,delay=0.0004"),
+                          ctl_args=RELAXED + ("--set", f"test.echo_wait_s={echo_wait_s}"),
+                          retry_if=_spoiled(None))
+    m = run.metrics
+    assert m is not None, run.ctl_stderr
+    assert m["final_state"] == "DONE", (m.get("abort_detail"), run.ctl_stderr[-2000:])
+    t, _, echo, _ = _feedback_frames(run)
+    fr = run.frames()
+    cmd = fr[(fr["rx"] == 0) & (fr["id"] == COMMAND_ID)]
+    idx = np.searchsorted(cmd["t_s"], t, side="right") - 1
+    ok = idx >= 0
+    lag = ((cmd["data"][idx[ok], 1].astype(int) & 0x0F) - echo[ok]) % 16
+    in_delay = (t[ok] > _rig_time_to_ctl(run, 2.2)) & (t[ok] < _rig_time_to_ctl(run, 2.9))
+    fresh = float(np.mean(lag[in_delay] == 0))
+    print(f"echo_wait_s {echo_wait_s}: fresh {fresh:.3f}, lags {np.bincount(lag[in_delay])}")
+    if echo_wait_s == 0.0:
+        assert fresh < 0.5, np.bincount(lag[in_delay])   # mostly one command behind
+    else:
+        assert fresh > 0.7, np.bincount(lag[in_delay])   # the loop waited for the answer
