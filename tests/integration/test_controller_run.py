@@ -60,7 +60,9 @@ def _assert_folder_readable(run_dir: Path) -> np.ndarray:
 
 def test_pid_shows_rig_lag_and_mcs_lowers_error(hub_port, tmp_path):
     """PID alone: J1 is the rig's 12-16 ms lag (paper's rig, DESIGN §4). MCS + PID lowers J2."""
-    rig = _rig()
+    # not a watchdog test: a VM stall of > 20 ms (the rig's default watchdog) latched the rig in FAULT
+    # once in CI and took both runs with it; the watchdog has tests of its own
+    rig = _rig("--watchdog", "0.2")
     try:
         _, dir_pid, m_pid = _run(tmp_path, "--set", 'control.law="pid"')
         _, dir_mcs, m_mcs = _run(tmp_path, "--set", 'control.law="mcs_pid"')
@@ -96,7 +98,7 @@ def test_rig_killed_mid_run_aborts_within_5_cycles(hub_port, tmp_path):
 
 
 def test_displacement_limit_aborts_with_that_reason(hub_port, tmp_path):
-    rig = _rig()
+    rig = _rig("--watchdog", "0.2")  # a VM stall must not pre-empt the limit with a WATCHDOG fault
     try:
         _, run_dir, metrics = _run(tmp_path, "--set", "safety.max_disp_m=0.005")
     finally:
