@@ -35,7 +35,9 @@ def _run(tmp_path: Path, *extra: str, timeout_s: float = 120) -> tuple[subproces
 
 
 def _rig(*extra: str) -> subprocess.Popen:
-    proc = start("rig-sim", "run", "--interface", "hub", "--quiet", *extra)
+    # a 0.2 s rig watchdog: none of these tests is about the watchdog (it has tests of its own), and a
+    # VM stall of > 20 ms (the default) latched the rig in FAULT in CI and spoiled runs
+    proc = start("rig-sim", "run", "--interface", "hub", "--quiet", "--watchdog", "0.2", *extra)
     wait_ready(proc)
     return proc
 
@@ -60,9 +62,7 @@ def _assert_folder_readable(run_dir: Path) -> np.ndarray:
 
 def test_pid_shows_rig_lag_and_mcs_lowers_error(hub_port, tmp_path):
     """PID alone: J1 is the rig's 12-16 ms lag (paper's rig, DESIGN §4). MCS + PID lowers J2."""
-    # not a watchdog test: a VM stall of > 20 ms (the rig's default watchdog) latched the rig in FAULT
-    # once in CI and took both runs with it; the watchdog has tests of its own
-    rig = _rig("--watchdog", "0.2")
+    rig = _rig()
     try:
         _, dir_pid, m_pid = _run(tmp_path, "--set", 'control.law="pid"')
         _, dir_mcs, m_mcs = _run(tmp_path, "--set", 'control.law="mcs_pid"')
@@ -98,7 +98,7 @@ def test_rig_killed_mid_run_aborts_within_5_cycles(hub_port, tmp_path):
 
 
 def test_displacement_limit_aborts_with_that_reason(hub_port, tmp_path):
-    rig = _rig("--watchdog", "0.2")  # a VM stall must not pre-empt the limit with a WATCHDOG fault
+    rig = _rig()
     try:
         _, run_dir, metrics = _run(tmp_path, "--set", "safety.max_disp_m=0.005")
     finally:
@@ -111,7 +111,8 @@ def test_displacement_limit_aborts_with_that_reason(hub_port, tmp_path):
 
 
 def test_controller_stalled_trips_rig_watchdog_and_aborts_after_sigcont(hub_port, tmp_path):
-    rig = _rig("--report", str(tmp_path / "rig.json"))
+    # the watchdog under test: the rig's default 20 ms (the last --watchdog wins over _rig's 0.2 s)
+    rig = _rig("--report", str(tmp_path / "rig.json"), "--watchdog", "0.02")
     ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--json", "--no-report",
                 *RELAXED)
     try:
