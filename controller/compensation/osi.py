@@ -182,6 +182,10 @@ class OnlineSystemIdentification(Compensator):
         self._floor2 = (p.norm_floor_m / self._A) ** 2
         # ring buffer of rows [-du/A, v*K*dt/A, e/A], doubled so every window is one strided view
         self._L = self._D + self._nu * self._K + 1
+        # stale feedback as missing only while the identification pause it causes (one window,
+        # D + n_u*K + 1 sub-steps) is short: at K 16 (113 sub-steps) 1-2 % stale cycles would stop
+        # identification altogether (seen in a real-time compare); at K 2 / D 15 it is 28
+        self.STALE_MEASUREMENT_IS_MISSING = self._L <= 40
         self._hist = np.zeros((2 * self._L, 3))
         self._theta_prev = np.zeros((self._nu, 3))
         self._theta = np.zeros((self._nu, 3))

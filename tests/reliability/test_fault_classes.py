@@ -190,6 +190,8 @@ def test_osi_sees_a_cycle_without_new_feedback_as_a_missing_measurement(hub_port
     sample is a one-sample lag jump it must not identify from. Its nan_inputs counter then equals
     the RUNNING cycles without new feedback."""
     run = two_process_run(tmp_path, rig_args=_fault_args("drop:at=1.5,duration=0.005", "drop:at=2.5,duration=0.005"),
+                          ctl_args=RELAXED + ("--set", "compensation.params.k_lag=2", "--set",
+                                              "compensation.params.id_delay=15"),
                           retry_if=_spoiled(None))
     m = run.metrics
     assert m is not None, run.ctl_stderr
