@@ -49,6 +49,17 @@ def _feedback_frames(run):
     return fb["t_s"], data[:, 1] & 0x0F, data[:, 1] >> 4, raw * 1e-7
 
 
+def _echo_lag(run):
+    """Per received feedback: its controller time and how many commands behind its echo is (0 = it
+    answers the newest command sent before it arrived)."""
+    t, _, echo, _ = _feedback_frames(run)
+    fr = run.frames()
+    cmd = fr[(fr["rx"] == 0) & (fr["id"] == COMMAND_ID)]
+    idx = np.searchsorted(cmd["t_s"], t, side="right") - 1
+    ok = idx >= 0
+    return t[ok], ((cmd["data"][idx[ok], 1].astype(int) & 0x0F) - echo[ok]) % 16
+
+
 def _rig_time_to_ctl(run, rig_t_s: float) -> float:
     """Controller time of a rig time: both clocks start together to within the first status frame."""
     fr = run.frames()
@@ -100,13 +111,7 @@ def test_delay_is_ridden_through_and_seen_in_the_echo(hub_port, tmp_path):
     assert_valve_null(rig)
     assert rig["faults_injected"]["delay"] > 400
     # while the delay is on, the newest feedback answers the command sent delay/period cycles earlier
-    t, counter, echo, _ = _feedback_frames(run)
-    fr = run.frames()
-    cmd = fr[(fr["rx"] == 0) & (fr["id"] == COMMAND_ID)]
-    idx = np.searchsorted(cmd["t_s"], t, side="right") - 1
-    ok = idx >= 0
-    lag = ((cmd["data"][idx[ok], 1].astype(int) & 0x0F) - echo[ok]) % 16
-    t_ok = t[ok]
+    t_ok, lag = _echo_lag(run)
     in_delay = (t_ok > _rig_time_to_ctl(run, 2.1)) & (t_ok < _rig_time_to_ctl(run, 2.4))
     before = (t_ok > _rig_time_to_ctl(run, 1.0)) & (t_ok < _rig_time_to_ctl(run, 1.3))
     # 5 ms at 1 kHz: the reply to command n arrives after command n+5
@@ -215,15 +220,9 @@ def test_echo_wait_takes_the_answer_to_the_last_command(hub_port, tmp_path, echo
     m = run.metrics
     assert m is not None, run.ctl_stderr
     assert m["final_state"] == "DONE", (m.get("abort_detail"), run.ctl_stderr[-2000:])
-    t, _, echo, _ = _feedback_frames(run)
-    fr = run.frames()
-    cmd = fr[(fr["rx"] == 0) & (fr["id"] == COMMAND_ID)]
-    idx = np.searchsorted(cmd["t_s"], t, side="right") - 1
-    ok = idx >= 0
-    lag = ((cmd["data"][idx[ok], 1].astype(int) & 0x0F) - echo[ok]) % 16
-    in_delay = (t[ok] > _rig_time_to_ctl(run, 2.2)) & (t[ok] < _rig_time_to_ctl(run, 2.9))
+    t, lag = _echo_lag(run)
+    in_delay = (t > _rig_time_to_ctl(run, 2.2)) & (t < _rig_time_to_ctl(run, 2.9))
     fresh = float(np.mean(lag[in_delay] == 0))
-    print(f"echo_wait_s {echo_wait_s}: fresh {fresh:.3f}, lags {np.bincount(lag[in_delay])}")
     if echo_wait_s == 0.0:
         assert fresh < 0.5, np.bincount(lag[in_delay])   # mostly one command behind
     else:
