@@ -13,7 +13,7 @@ Examples::
     rths motion elcentro --plot elcentro.png     # a ground-motion record: PGA, duration, step
     rths report RUN_DIR                          # rebuild a run folder's report (also after a crash)
 
-Without --interface the programs use python-can's configuration, else vcan0, else the loopback hub.
+Without --interface the programs use python-can's configuration, else vcan0, else the host bus (hostbus).
 Each command has --help.
 """
 from __future__ import annotations

@@ -27,12 +27,14 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group(
         "CAN bus",
         "Without --interface: python-can's own configuration (CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE, "
-        "~/.canrc), else vcan0 if the kernel has it, else the loopback hub on 127.0.0.1 "
-        "(started on demand, gone when the last program leaves).")
+        "~/.canrc), else vcan0 if the kernel has it, else the host bus (hostbus: AF_UNIX datagrams "
+        "between the programs of this host, no relay; channel $RTHS_HOSTBUS_CHANNEL or 'rths').")
     g.add_argument("--interface", "-i", metavar="NAME",
                    help="python-can interface: socketcan, pcan, kvaser, vector, remote, udp_multicast, "
-                        "virtual, ... or 'hub' for the embedded loopback hub")
-    g.add_argument("--channel", "-c", metavar="CH", help="channel, e.g. vcan0, can0, PCAN_USBBUS1")
+                        "virtual, hostbus, ... or 'hub' for the loopback hub (python-can-remote on "
+                        "127.0.0.1, started on demand)")
+    g.add_argument("--channel", "-c", metavar="CH",
+                   help="channel, e.g. vcan0, can0, PCAN_USBBUS1; for hostbus a name or a directory")
     g.add_argument("--bitrate", "-b", type=int, metavar="BIT_PER_S",
                    help="bus bitrate (for SocketCAN set it with `ip link`; used here for load checks)")
     g.add_argument("--hub-port", type=int, metavar="PORT",

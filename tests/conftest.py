@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +31,18 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.fixture(autouse=True)
+def private_hostbus(monkeypatch) -> Path:
+    """Every test on its own host bus channel (the embedded default where vcan0 is missing), so tests
+    running at the same time on one machine never hear each other's frames. A short path: an AF_UNIX
+    socket path holds at most 107 bytes."""
+    root = tempfile.mkdtemp(prefix="rths-hb-")
+    channel = Path(root) / "bus"
+    monkeypatch.setenv("RTHS_HOSTBUS_CHANNEL", str(channel))
+    yield channel
+    shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.fixture

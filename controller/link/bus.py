@@ -5,11 +5,13 @@ Precedence, resolved once at start:
 1. ``--interface`` / ``--channel`` / ``--bitrate`` on the command line;
 2. python-can's own configuration: ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE`` environment
    variables, ``CAN_CONFIG``, ``~/.canrc`` or ``can.ini`` contexts (``--can-context``);
-3. the embedded default: SocketCAN ``vcan0`` if the kernel has it, otherwise the loopback hub
-   (python-can-remote bound to 127.0.0.1, started on demand, see :mod:`controller.link.hub`).
+3. the embedded default: SocketCAN ``vcan0`` if the kernel has it, otherwise the host bus
+   (``hostbus``: AF_UNIX datagrams between the processes of this host, no relay process, see
+   :mod:`controller.link.hostbus`), channel ``$RTHS_HOSTBUS_CHANNEL`` or ``rths``.
 
-``--interface hub`` names the embedded hub explicitly. Nothing binds or sends anywhere but loopback
-unless the user names a real interface.
+``--interface hub`` names the loopback hub (python-can-remote bound to 127.0.0.1, started on demand,
+see :mod:`controller.link.hub`), the default before the host bus. Nothing binds or sends anywhere but
+loopback or the host unless the user names a real interface.
 """
 from __future__ import annotations
 
@@ -30,6 +32,9 @@ log = logging.getLogger(__name__)
 HUB = "hub"
 DEFAULT_HUB_PORT = 54701
 HUB_PORT_ENV = "RTHS_HUB_PORT"
+HOSTBUS = "hostbus"
+DEFAULT_HOSTBUS_CHANNEL = "rths"
+HOSTBUS_CHANNEL_ENV = "RTHS_HOSTBUS_CHANNEL"
 
 
 @dataclass(frozen=True)
@@ -47,6 +52,14 @@ class BusSpec:
         rate = f" @ {self.bitrate} bit/s" if self.bitrate else ""
         if self.interface == HUB:
             return f"loopback hub ws://127.0.0.1:{self.hub_port}/ ({self.origin})"
+        if self.interface == HOSTBUS:
+            from controller.link.hostbus import channel_directory
+
+            try:
+                where = str(channel_directory(self.channel or DEFAULT_HOSTBUS_CHANNEL))
+            except can.CanError:
+                where = repr(self.channel)
+            return f"host bus {where} ({self.origin})"
         return f"{self.interface}:{self.channel}{rate} ({self.origin})"
 
 
@@ -88,6 +101,21 @@ def hub_port_from_env(default: int = DEFAULT_HUB_PORT) -> int:
     return port
 
 
+def hostbus_channel_from_env(default: str = DEFAULT_HOSTBUS_CHANNEL) -> str:
+    """The host bus channel of the embedded default: ``$RTHS_HOSTBUS_CHANNEL`` (a name or an absolute
+    directory), else ``rths``."""
+    raw = os.environ.get(HOSTBUS_CHANNEL_ENV)
+    if raw is None or raw == "":
+        return default
+    from controller.link.hostbus import channel_directory
+
+    try:
+        channel_directory(raw)
+    except can.CanError as err:
+        raise BusError(f"{HOSTBUS_CHANNEL_ENV}: {err}") from None
+    return raw
+
+
 def available_interfaces() -> list[str]:
     return sorted(set(can.VALID_INTERFACES) | {HUB})
 
@@ -102,6 +130,8 @@ def resolve(interface: str | None = None, channel: str | None = None, bitrate: i
                            f"{', '.join(available_interfaces())}")
         if interface == HUB:
             return BusSpec(HUB, None, bitrate, "command line", port)
+        if interface == HOSTBUS and channel is None:
+            return BusSpec(HOSTBUS, hostbus_channel_from_env(), bitrate, "command line", port)
         if channel is None and interface not in ("virtual",):
             cfg = _python_can_config(can_context)
             channel = cfg.get("channel") if cfg and cfg.get("interface") == interface else None
@@ -118,7 +148,7 @@ def resolve(interface: str | None = None, channel: str | None = None, bitrate: i
     ok, why = vcan0_available()
     if ok:
         return BusSpec("socketcan", "vcan0", bitrate, "embedded default: vcan0 exists", port)
-    return BusSpec(HUB, None, bitrate, f"embedded default: {why}", port)
+    return BusSpec(HOSTBUS, hostbus_channel_from_env(), bitrate, f"embedded default: {why}", port)
 
 
 def _python_can_config(context: str | None) -> dict[str, Any] | None:

@@ -49,21 +49,47 @@ def test_ping_over_loopback_hub(hub_port):
     assert rig.returncode == 0, rig.stderr.read()
 
 
-def test_embedded_default_is_hub_here_and_leaves_nothing_behind(hub_port):
-    """No --interface at all: the programs agree on the embedded default and the hub goes away."""
+def test_embedded_default_is_the_host_bus_here_and_leaves_nothing_behind(hub_port, private_hostbus):
+    """No --interface at all: the programs agree on the embedded default (the host bus where vcan0 is
+    missing), every command is answered, no hub is started and no socket is left behind."""
     ok, _ = vcan0_available()
     if ok:
         pytest.skip("vcan0 exists here: the embedded default is vcan0, tested in test_ping_over_vcan0")
     rig = start("rig-sim", "run", "--quiet")
     try:
         line = wait_ready(rig)
-        assert "loopback hub" in line and f"127.0.0.1:{hub_port}" in line
+        assert f"host bus {private_hostbus} (embedded default" in line, line
         result = _ping_json(count=N_FRAMES)
     finally:
         rig.send_signal(signal.SIGINT)
         rig.wait(timeout=20)
-    _assert_no_loss(result)
-    # the hub_port fixture asserts that the hub has exited after the test
+    assert rig.returncode == 0, rig.stderr.read()
+    _assert_every_command_answered(result)
+    assert not port_open(hub_port)  # the hub_port fixture also checks that no hub is left
+    assert [p.name for p in private_hostbus.iterdir()] == ["generation"]
+
+
+def _assert_every_command_answered(result: dict) -> None:
+    """Every command got its feedback, nothing corrupted, stale or lost on the way. (``lost`` in the
+    result counts round trips that could not be paired because a reply came more than 16 commands late:
+    a scheduling delay of this machine, not a frame the bus lost.)"""
+    assert result["sent"] == N_FRAMES and result["received"] == N_FRAMES, result
+    for kind in ("crc_error", "counter_repeat", "counter_jump", "wrong_length", "out_of_range"):
+        assert result["errors"][kind] == 0, result["errors"]
+
+
+def test_ping_over_the_host_bus_by_name(private_hostbus):
+    """`-i hostbus -c DIR` explicitly, as a user on another python-can program would name it."""
+    rig = start("rig-sim", "run", "-i", "hostbus", "-c", str(private_hostbus), "--quiet")
+    try:
+        wait_ready(rig)
+        result = _ping_json("-i", "hostbus", "-c", str(private_hostbus))
+    finally:
+        rig.send_signal(signal.SIGTERM)
+        rig.wait(timeout=20)
+    assert rig.returncode == 0, rig.stderr.read()
+    _assert_every_command_answered(result)
+    assert result["rtt_us"]["p50"] > 0
 
 
 @pytest.mark.netns

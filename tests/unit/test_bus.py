@@ -1,6 +1,7 @@
 """Bus selection and the programs' answers to bad input before anything is sent."""
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 
@@ -39,7 +40,28 @@ def test_embedded_default(monkeypatch):
     if ok:
         assert (spec.interface, spec.channel) == ("socketcan", "vcan0")
     else:
-        assert spec.interface == "hub" and why in spec.origin
+        assert spec.interface == "hostbus" and why in spec.origin
+        assert spec.channel == os.environ["RTHS_HOSTBUS_CHANNEL"]  # the test's private channel
+
+
+def test_embedded_default_host_bus_channel(monkeypatch):
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", "/nonexistent")
+    if busmod.vcan0_available()[0]:
+        pytest.skip("vcan0 exists: the embedded default is vcan0")
+    monkeypatch.delenv("RTHS_HOSTBUS_CHANNEL")
+    spec = busmod.resolve()
+    assert (spec.interface, spec.channel) == ("hostbus", "rths")
+    assert spec.describe().startswith("host bus /") and spec.describe().split()[2].endswith("/rths")
+    monkeypatch.setenv("RTHS_HOSTBUS_CHANNEL", "../up")
+    with pytest.raises(BusError, match="RTHS_HOSTBUS_CHANNEL"):
+        busmod.resolve()
+
+
+def test_hub_stays_selectable(monkeypatch):
+    spec = busmod.resolve("hub")
+    assert spec.interface == "hub" and "loopback hub" in spec.describe()
 
 
 def test_bad_hub_port_environment(monkeypatch):

@@ -1,0 +1,412 @@
+"""python-can interface ``hostbus``: a CAN bus between the processes of one host, with no relay process.
+
+Registered through python-can's own plug-in point (the ``can.interface`` entry point), so any python-can
+program on this host can join it::
+
+    can.Bus(interface="hostbus", channel="rths")            # <runtime dir>/rths
+    can.Bus(interface="hostbus", channel="/tmp/mybus")      # an absolute path: that directory
+
+A channel is a directory, mode 0700, owned by the user (``$XDG_RUNTIME_DIR/rths-hostbus/<name>``, else
+``<tmp>/rths-hostbus-<uid>/<name>``). Every bus instance listens on one ``AF_UNIX`` ``SOCK_SEQPACKET``
+socket there; a member that joins connects to every member present, so each pair of members shares one
+connection, and ``send`` writes the frame on each: every node sees every frame, as on a CAN bus. One
+system call per member in the sender, one wake-up in each receiver, no process in between (the loopback
+hub costs two more wake-ups and a JSON/websocket encoding per frame). Nothing leaves the host:
+``AF_UNIX`` has no network address, and the directory's mode keeps other users out. Why connected
+records rather than datagrams to a path (a queue of 11 frames per receiver), UDP, multicast or shared
+memory: docs/hostbus.md.
+
+Joins are serialised by an ``flock`` on the channel's ``generation`` file (so two members starting at
+once cannot connect to each other twice); a joiner then writes a new random value into that 8-byte file,
+which every member has mapped into memory. ``send`` and ``recv`` compare it (a memory read, no system
+call) and accept the new connections only when it changed; a member waiting in ``recv`` is woken by the
+connection itself. A member that leaves or is killed (SIGKILL too) closes its connections in the kernel:
+the others see end-of-file or ``EPIPE`` and drop it; its socket file, left behind by a kill, is removed
+by the next member that finds it refusing connections once its process is gone.
+
+``recv(timeout)`` waits with ``select`` (microsecond timeouts; ``poll``, ``epoll`` and socket timeouts
+round up to whole milliseconds in CPython 3.11); ``recv(timeout=0)`` is one non-blocking read per
+member. A malformed record (:mod:`controller.link.hostbus_frame`) is counted in :attr:`HostBus.stats`
+by reason and dropped; ``recv`` never raises for it. ``send`` never blocks: a member whose queue is full
+(about 278 frames, its connection's socket buffer) loses that frame, counted in ``stats.overruns``.
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import logging
+import mmap
+import os
+import re
+import select
+import socket
+import stat
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+from can.typechecking import CanFilters
+
+from controller.link import hostbus_frame as frame
+
+log = logging.getLogger(__name__)
+
+GENERATION_FILE = "generation"
+SOCKET_SUFFIX = ".sock"
+_MEMBER_NAME = re.compile(r"(\d+)-[0-9a-f]{8}\.sock")
+_CHANNEL_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+MAX_SOCKET_PATH = 107  # sun_path holds 108 bytes with the terminating NUL
+_RECV_SIZE = frame.MAX_RECORD + 1  # one more: a longer (cut) record shows as too long
+_GONE = (errno.EPIPE, errno.ECONNRESET, errno.ENOTCONN, errno.ECONNREFUSED)
+_SEND_FLAGS = socket.MSG_NOSIGNAL
+
+
+@dataclass
+class HostBusStats:
+    """What one member counted. ``malformed`` by reason (:data:`hostbus_frame.REASONS`)."""
+
+    sent: int = 0
+    received: int = 0
+    malformed: dict[str, int] = field(default_factory=dict)
+    overruns: int = 0        # copies a member could not take (its queue was full): it lost that frame
+    members_gone: int = 0    # connections that ended (a member left or was killed)
+    fd_skipped: int = 0      # CAN FD frames received on a bus opened without fd=True
+
+    @property
+    def malformed_total(self) -> int:
+        return sum(self.malformed.values())
+
+
+def default_root() -> Path:
+    """Where named channels live: ``$XDG_RUNTIME_DIR/rths-hostbus``, else ``<tmp>/rths-hostbus-<uid>``."""
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg and os.path.isabs(xdg) and os.path.isdir(xdg):
+        return Path(xdg) / "rths-hostbus"
+    return Path(tempfile.gettempdir()) / f"rths-hostbus-{os.geteuid()}"
+
+
+def channel_directory(channel: Any) -> Path:
+    """The directory of ``channel``: an absolute path as it is, a name under :func:`default_root`."""
+    name = str(channel)
+    if os.path.isabs(name):
+        return Path(name)
+    if not _CHANNEL_NAME.fullmatch(name):
+        raise can.CanInitializationError(
+            f"hostbus channel: expected a name of letters, digits, '_', '.', '-' (at most 64) or an "
+            f"absolute directory path, got {name!r}")
+    return default_root() / name
+
+
+def private_directory(path: Path) -> None:
+    """Create ``path`` (mode 0700) if missing; insist that it is our directory and nobody else's."""
+    try:
+        os.mkdir(path, 0o700)
+    except FileExistsError:
+        pass
+    except OSError as err:
+        raise can.CanInitializationError(
+            f"hostbus: cannot create the channel directory {path}: {err.strerror or err}") from err
+    st = os.lstat(path)
+    if not stat.S_ISDIR(st.st_mode):
+        raise can.CanInitializationError(
+            f"hostbus: {path} is not a directory (a symlink or a file); remove it or choose another "
+            f"channel")
+    if st.st_uid != os.geteuid():
+        raise can.CanInitializationError(
+            f"hostbus: directory {path} belongs to uid {st.st_uid}, expected uid {os.geteuid()} (this "
+            f"user); remove it or choose another channel")
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o077:
+        raise can.CanInitializationError(
+            f"hostbus: directory {path} has mode {mode:04o}, expected 0700 (group or others could "
+            f"inject frames); fix it with `chmod 700 {path}` or choose another channel")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class HostBus(can.BusABC):
+    """One member of a host-local CAN bus (see the module docstring).
+
+    Parameters
+    ----------
+    channel:
+        A channel name (a directory under :func:`default_root`) or an absolute directory path.
+    receive_own_messages:
+        Also receive the frames this instance sends (``is_rx`` False).
+    fd:
+        Send and receive CAN FD frames; without it FD frames are refused on send and skipped on receive
+        (as on a SocketCAN socket without ``CAN_RAW_FD_FRAMES``).
+    can_filters:
+        python-can filters, applied by :class:`can.BusABC`.
+    """
+
+    def __init__(self, channel: Any = "rths", can_filters: CanFilters | None = None,
+                 receive_own_messages: bool = False, fd: bool = False, **kwargs: Any):
+        self.directory = channel_directory(channel)
+        self.channel = str(channel)
+        self.stats = HostBusStats()
+        self._fd = bool(fd)
+        self._sender_id = int.from_bytes(os.urandom(4), "little") or 1
+        self._name = f"{os.getpid()}-{self._sender_id:08x}{SOCKET_SUFFIX}"
+        self._path = str(self.directory / self._name)
+        if len(os.fsencode(self._path)) > MAX_SOCKET_PATH:
+            raise can.CanInitializationError(
+                f"hostbus: socket path {self._path} is {len(os.fsencode(self._path))} bytes, AF_UNIX "
+                f"allows {MAX_SOCKET_PATH}; choose a shorter channel directory")
+        if not os.path.isabs(self.channel):
+            private_directory(self.directory.parent)
+        private_directory(self.directory)
+        self._lock = threading.Lock()
+        self._links: tuple[socket.socket, ...] = ()  # one connection per other member (+ own loop)
+        self._own_out: socket.socket | None = None
+        self._rr = 0
+        self._buf = bytearray(_RECV_SIZE)
+        self._gen_fd, self._gen_map = self._open_generation()
+        self._listen = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            self._join()
+        except BaseException:
+            self._close_all()
+            raise
+        if receive_own_messages:  # a private loop: own frames come back through the same read path
+            out, back = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            out.setblocking(False)
+            back.setblocking(False)
+            self._own_out = out
+            self._links += (back,)
+        self.channel_info = f"hostbus {self.directory} (member {self._name})"
+        self._can_protocol = can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    # -- membership -----------------------------------------------------------------------------------
+
+    def _open_generation(self) -> tuple[int, mmap.mmap]:
+        path = self.directory / GENERATION_FILE
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        except OSError as err:
+            raise can.CanInitializationError(f"hostbus: cannot open {path}: {err.strerror or err}") from err
+        try:
+            if os.fstat(fd).st_size < 8:
+                os.ftruncate(fd, 8)
+            return fd, mmap.mmap(fd, 8)
+        except (OSError, ValueError) as err:
+            os.close(fd)
+            raise can.CanInitializationError(f"hostbus: cannot map {path}: {err}") from err
+
+    def _join(self) -> None:
+        """Bind, listen, and connect to every member present, all under the channel's lock."""
+        fcntl.flock(self._gen_fd, fcntl.LOCK_EX)
+        try:
+            try:
+                self._listen.bind(self._path)
+                self._listen.listen(64)
+            except OSError as err:
+                raise can.CanInitializationError(
+                    f"hostbus: cannot create the socket {self._path}: {err.strerror or err}") from err
+            self._listen.setblocking(False)
+            self._gen_seen = self._gen_map[0:8]
+            links = []
+            for entry in os.scandir(self.directory):
+                if entry.name != self._name and _MEMBER_NAME.fullmatch(entry.name):
+                    sock = self._connect(entry.name)
+                    if sock is not None:
+                        links.append(sock)
+            self._links = tuple(links)
+            self._gen_map[0:8] = os.urandom(8)  # random, not +1: two bumps can never cancel out
+        finally:
+            fcntl.flock(self._gen_fd, fcntl.LOCK_UN)
+
+    def _connect(self, name: str) -> socket.socket | None:
+        path = str(self.directory / name)
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        sock.setblocking(False)
+        try:
+            sock.connect(path)
+            return sock
+        except OSError as err:
+            sock.close()
+            if err.errno == errno.ECONNREFUSED:
+                self._remove_if_stale(name)
+            elif err.errno != errno.ENOENT:
+                log.warning("hostbus: cannot reach the member %s: %s", path, err)
+            return None
+
+    def _remove_if_stale(self, name: str) -> None:
+        """Remove a socket file nobody listens on, once the process that made it is gone."""
+        m = _MEMBER_NAME.fullmatch(name)
+        if m is None or _pid_alive(int(m.group(1))):
+            return
+        try:
+            os.unlink(self.directory / name)
+            log.info("hostbus: removed the stale socket %s", self.directory / name)
+        except OSError:
+            pass
+
+    def _accept(self) -> None:
+        """Take the connections of members that joined since the last look."""
+        with self._lock:
+            self._gen_seen = self._gen_map[0:8]  # before accepting: a later join changes it again
+            new = []
+            while True:
+                try:
+                    sock, _ = self._listen.accept()
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as err:
+                    log.warning("hostbus: accept failed on %s: %s", self._path, err)
+                    break
+                sock.setblocking(False)
+                new.append(sock)
+            if new:
+                self._links += tuple(new)
+
+    def _drop(self, sock: socket.socket) -> None:
+        with self._lock:
+            if sock in self._links:
+                self._links = tuple(s for s in self._links if s is not sock)
+                self.stats.members_gone += 1
+        sock.close()
+
+    @property
+    def members(self) -> int:
+        """How many other members this instance is connected to."""
+        if self._gen_map[0:8] != self._gen_seen:
+            self._accept()
+        return len(self._links) - (self._own_out is not None)
+
+    # -- frames ---------------------------------------------------------------------------------------
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Put ``msg`` on the bus. Never blocks (``timeout`` is unused): a member whose queue is full
+        loses this frame, counted in ``stats.overruns``."""
+        if self._is_shutdown:
+            raise can.CanOperationError("hostbus: send on a bus that has been shut down")
+        if self._gen_map[0:8] != self._gen_seen:
+            self._accept()
+        record = frame.encode(msg, self._sender_id, fd_allowed=self._fd)
+        own = self._own_out
+        for sock in (self._links if own is None else (*self._links, own)):
+            try:
+                sock.send(record, _SEND_FLAGS)
+            except BlockingIOError:
+                self.stats.overruns += 1
+            except OSError as err:
+                if err.errno in _GONE:
+                    self._drop(sock)
+                elif err.errno == errno.ENOBUFS:
+                    self.stats.overruns += 1
+                else:
+                    raise can.CanOperationError(f"hostbus: send failed: {err}", err.errno) from err
+        self.stats.sent += 1
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._is_shutdown:
+            raise can.CanOperationError("hostbus: receive on a bus that has been shut down")
+        if self._gen_map[0:8] != self._gen_seen:
+            self._accept()
+        buf = self._buf
+        deadline = None
+        while True:
+            links = self._links
+            n = len(links)
+            got = False
+            for k in range(n):
+                sock = links[(self._rr + k) % n]
+                try:
+                    size = sock.recv_into(buf)
+                except BlockingIOError:
+                    continue
+                except OSError as err:
+                    if err.errno not in _GONE:
+                        raise can.CanOperationError(f"hostbus: receive failed: {err}", err.errno) from err
+                    size = 0
+                if size == 0 and self._at_end(sock):  # end of file: that member has gone
+                    self._drop(sock)
+                    got = True
+                    break
+                self._rr = (self._rr + k + 1) % n  # next time start after this one: no member starves
+                msg = frame.decode(buf, size, self.channel, self._sender_id)
+                if type(msg) is str:
+                    self._malformed(msg, size)
+                elif msg.is_fd and not self._fd:
+                    self.stats.fd_skipped += 1
+                else:
+                    self.stats.received += 1
+                    return msg, False
+                got = True
+                break
+            if got:
+                continue  # something was read but nothing to return: look again at once
+            if timeout is None:
+                left = None
+            else:
+                now = time.perf_counter()
+                if deadline is None:
+                    deadline = now + timeout
+                left = deadline - now
+                if left <= 0.0:
+                    return None, False
+            ready = select.select((*links, self._listen), (), (), left)[0]
+            if not ready:
+                return None, False
+            if self._listen in ready:
+                self._accept()
+
+    @staticmethod
+    def _at_end(sock: socket.socket) -> bool:
+        """After a read of 0 bytes: end of file, or a zero-length record (nothing queued behind it)?"""
+        try:
+            return sock.recv(1, socket.MSG_PEEK) == b""  # empty again: end of file (or more empty records)
+        except BlockingIOError:
+            return False
+        except OSError:
+            return True
+
+    def _malformed(self, reason: str, size: int) -> None:
+        counts = self.stats.malformed
+        if not counts:
+            log.warning("hostbus %s: dropped a malformed record (%s, %d bytes); further ones are "
+                        "counted in stats.malformed", self.directory, reason, size)
+        counts[reason] = counts.get(reason, 0) + 1
+
+    def _close_all(self) -> None:
+        with self._lock:
+            links, self._links = self._links, ()
+        for sock in (*links, self._listen, *((self._own_out,) if self._own_out else ())):
+            sock.close()
+        try:
+            os.unlink(self._path)
+        except OSError:
+            pass
+        try:
+            self._gen_map.close()
+            os.close(self._gen_fd)
+        except (ValueError, OSError):
+            pass
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        self._close_all()  # the others see end-of-file on their connection to this member
+        super().shutdown()
+
+    @staticmethod
+    def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
+        try:
+            return [{"interface": "hostbus", "channel": e.name} for e in os.scandir(default_root())
+                    if e.is_dir()]
+        except OSError:
+            return []

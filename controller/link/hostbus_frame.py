@@ -1,0 +1,97 @@
+"""The host bus's frame on the socket: one fixed little-endian record per CAN frame (docs/hostbus.md).
+
+======  =====  ==========================================================================================
+offset  bytes  field
+======  =====  ==========================================================================================
+0       2      magic ``b"HB"``
+2       1      version, 1
+3       1      flags: bit 0 extended id, 1 remote, 2 error frame, 3 CAN FD, 4 bitrate switch, 5 ESI
+4       4      arbitration id (11 bits, or 29 with the extended or error flag)
+8       1      data length in bytes: 0..8, with FD also 12, 16, 20, 24, 32, 48, 64
+9       3      reserved, zero
+12      4      sender id (random per bus instance: tells a member its own frames)
+16      8      sender's ``time.time()`` when sent (float64): the frame's timestamp
+24      n      exactly ``length`` data bytes (none for a remote frame)
+======  =====  ==========================================================================================
+
+Anything else (a record of another size, another magic or version, unknown flags, a non-zero reserved
+byte, a length the header does not allow, an identifier out of range) is malformed: :func:`decode`
+names the reason and never raises.
+"""
+from __future__ import annotations
+
+import struct
+import time
+
+import can
+
+MAGIC = b"HB"
+VERSION = 1
+HEADER = struct.Struct("<2sBBIB3xId")
+FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_FD, FLAG_BRS, FLAG_ESI = (1 << i for i in range(6))
+KNOWN_FLAGS = 0x3F
+CLASSIC_LENGTHS = frozenset(range(9))
+FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
+MAX_RECORD = HEADER.size + 64
+_ID_LIMIT_WIDE = 1 << 29
+_ID_LIMIT_STD = 1 << 11
+# one packer per data length: a single pack call pads or cuts the data to the length
+_PACKERS = {n: struct.Struct(HEADER.format + f"{n}s") for n in FD_LENGTHS}
+_unpack_header = HEADER.unpack_from
+_HDR = HEADER.size
+
+# reasons a record is malformed (the keys of HostBusStats.malformed)
+REASONS = ("size", "magic", "version", "flags", "length", "id")
+
+
+def encode(msg: can.Message, sender_id: int, *, fd_allowed: bool) -> bytes:
+    """The record of ``msg``. A frame no CAN controller could send is a :class:`can.CanOperationError`."""
+    n = msg.dlc
+    flags = (FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0) \
+        | (FLAG_ERROR if msg.is_error_frame else 0)
+    if msg.is_fd:
+        if not fd_allowed:
+            raise can.CanOperationError("hostbus: a CAN FD frame on a bus opened without fd=True")
+        if msg.is_remote_frame:
+            raise can.CanOperationError("hostbus: CAN FD has no remote frames")
+        if n not in FD_LENGTHS:
+            raise can.CanOperationError(f"hostbus: expected a CAN FD length in {sorted(FD_LENGTHS)}, "
+                                        f"got dlc {n}")
+        flags |= FLAG_FD | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator
+                                                                      else 0)
+    elif n not in CLASSIC_LENGTHS:
+        raise can.CanOperationError(f"hostbus: expected a classic CAN dlc 0..8, got {n}")
+    can_id = msg.arbitration_id
+    if not 0 <= can_id < (_ID_LIMIT_WIDE if flags & (FLAG_EXTENDED | FLAG_ERROR) else _ID_LIMIT_STD):
+        raise can.CanOperationError(f"hostbus: arbitration id 0x{can_id:X} out of range for a "
+                                    f"{'29' if msg.is_extended_id else '11'}-bit identifier")
+    packer = _PACKERS[0 if msg.is_remote_frame else n]  # a remote frame: its length, no data bytes
+    try:
+        return packer.pack(MAGIC, VERSION, flags, can_id, n, sender_id, time.time(), msg.data)
+    except struct.error:  # data held as a list of ints or another buffer type
+        return packer.pack(MAGIC, VERSION, flags, can_id, n, sender_id, time.time(), bytes(msg.data))
+
+
+def decode(buf: bytearray, size: int, channel: str, own_id: int) -> can.Message | str:
+    """The frame in ``buf[:size]``, or the reason (one of :data:`REASONS`) it is malformed."""
+    if size < _HDR or size > MAX_RECORD:
+        return "size"
+    magic, version, flags, can_id, n, sender, ts = _unpack_header(buf)
+    if magic != MAGIC:
+        return "magic"
+    if version != VERSION:
+        return "version"
+    is_fd = flags & FLAG_FD
+    remote = flags & FLAG_REMOTE
+    if flags & ~KNOWN_FLAGS or (is_fd and remote) or (flags & (FLAG_BRS | FLAG_ESI) and not is_fd) \
+            or buf[9] or buf[10] or buf[11]:
+        return "flags"
+    if n not in (FD_LENGTHS if is_fd else CLASSIC_LENGTHS) or size != _HDR + (0 if remote else n):
+        return "length"
+    if can_id >= (_ID_LIMIT_WIDE if flags & (FLAG_EXTENDED | FLAG_ERROR) else _ID_LIMIT_STD):
+        return "id"
+    return can.Message(timestamp=ts, arbitration_id=can_id, is_extended_id=bool(flags & FLAG_EXTENDED),
+                       is_remote_frame=bool(remote), is_error_frame=bool(flags & FLAG_ERROR),
+                       channel=channel, dlc=n, data=buf[_HDR:size], is_fd=bool(is_fd),
+                       is_rx=sender != own_id, bitrate_switch=bool(flags & FLAG_BRS),
+                       error_state_indicator=bool(flags & FLAG_ESI))

@@ -1,0 +1,417 @@
+"""The host bus (python-can interface ``hostbus``): CAN broadcast semantics between bus instances, its
+record format, its timeouts, and its behaviour when a member dies or sends garbage."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import can
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from controller.errors import BusError
+from controller.link import bus as busmod
+from controller.link import hostbus_frame as frame
+from controller.link.hostbus import HostBus
+
+# The controller's echo wait: up to 0.4 ms inside a 1 ms cycle whose own work is budgeted at 0.15 ms
+# (issue 11, p50). A wait that ends later than 1 - 0.15 ms after the cycle start costs the deadline.
+ECHO_WAIT_S = 0.0004
+PERIOD_S = 0.001
+COMPUTE_BUDGET_S = 0.00015
+MAX_OVERSHOOT_S = PERIOD_S - COMPUTE_BUDGET_S - ECHO_WAIT_S   # 0.45 ms
+
+
+@pytest.fixture
+def chan(private_hostbus) -> str:
+    return str(private_hostbus)
+
+
+@pytest.fixture
+def buses(chan):
+    opened: list[can.BusABC] = []
+
+    def make(**kw) -> can.BusABC:
+        b = can.Bus(interface="hostbus", channel=chan, **kw)
+        opened.append(b)
+        return b
+
+    yield make
+    for b in opened:
+        b.shutdown()
+
+
+def msg(can_id: int, data: bytes = b"", **kw) -> can.Message:
+    kw.setdefault("is_extended_id", False)
+    return can.Message(arbitration_id=can_id, data=data, **kw)
+
+
+def drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(timeout=0.0)) is not None:
+        out.append(m)
+    return out
+
+
+def test_registered_through_python_cans_entry_point():
+    assert "hostbus" in can.VALID_INTERFACES
+    assert busmod.resolve("hostbus").interface == "hostbus"
+
+
+def test_every_member_sees_every_frame_of_the_others_once_and_in_order(buses):
+    a, b, c = buses(), buses(), buses()
+    assert (a.members, b.members, c.members) == (2, 2, 2)
+    for i in range(50):
+        a.send(msg(0x100, bytes([i, 1, 2, 3, 4, 5, 6, 7])))
+    c.send(msg(0x1ABCDEF, b"\xff", is_extended_id=True))
+    for rx in (b, c):
+        got = drain(rx)
+        from_a = [m for m in got if m.arbitration_id == 0x100]
+        assert [m.data[0] for m in from_a] == list(range(50))
+        assert all(m.is_rx and m.dlc == 8 and not m.is_extended_id for m in from_a)
+    assert [m.arbitration_id for m in drain(a)] == [0x1ABCDEF]  # only c's frame: never its own
+    # b got c's frame too, with every field
+    c.send(msg(0x1ABCDEF, b"\x01\x02", is_extended_id=True))
+    (m,) = drain(b)
+    assert (m.arbitration_id, m.is_extended_id, bytes(m.data), m.dlc) == (0x1ABCDEF, True, b"\x01\x02", 2)
+
+
+def test_own_messages_only_when_asked_and_marked_as_sent(buses):
+    a = buses(receive_own_messages=True)
+    b = buses()
+    a.send(msg(0x10, b"a"))
+    b.send(msg(0x20, b"b"))
+    got = [(m.arbitration_id, m.is_rx) for m in drain(a)]
+    assert sorted(got) == [(0x10, False), (0x20, True)]
+    assert [(m.arbitration_id, m.is_rx) for m in drain(b)] == [(0x10, True)]  # b: not its own
+    assert a.members == 1
+
+
+def test_filters_are_python_cans(buses):
+    a = buses()
+    b = buses(can_filters=[{"can_id": 0x120, "can_mask": 0x7F0, "extended": False}])
+    for can_id in (0x120, 0x12F, 0x130, 0x020):
+        a.send(msg(can_id))
+    a.send(msg(0x125, is_extended_id=True))
+    assert [m.arbitration_id for m in drain(b)] == [0x120, 0x12F]
+
+
+def _elapsed_s(bus: can.BusABC, timeout_s: float, n: int) -> list[float]:
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        assert bus.recv(timeout=timeout_s) is None
+        out.append(time.perf_counter() - t0)
+    return sorted(out)
+
+
+def test_sub_millisecond_timeouts_are_honoured(buses):
+    """recv(0.4 ms) on an empty bus: never shorter, and (median) over before the cycle's work must
+    start; a wait rounded up to a whole millisecond (poll, epoll, socket timeouts) misses that."""
+    a, b = buses(), buses()
+    waits = _elapsed_s(b, ECHO_WAIT_S, 41)
+    assert waits[0] >= ECHO_WAIT_S
+    assert waits[len(waits) // 2] < ECHO_WAIT_S + MAX_OVERSHOOT_S, waits
+    # a drain does not wait: a millisecond tick would be a whole cycle
+    drains = _elapsed_s(b, 0.0, 41)
+    assert drains[len(drains) // 2] < MAX_OVERSHOOT_S, drains
+
+
+def test_a_frame_ends_a_long_wait_at_once(buses):
+    a, b = buses(), buses()
+    timer = threading.Timer(0.05, lambda: a.send(msg(0x7FF, b"x")))
+    t0 = time.perf_counter()
+    timer.start()
+    m = b.recv(timeout=5.0)
+    elapsed = time.perf_counter() - t0
+    timer.join()
+    assert m is not None and m.arbitration_id == 0x7FF
+    assert elapsed < 2.5  # woken by the frame (at 0.05 s), not by the 5 s timeout
+
+
+def test_a_member_that_joins_later_is_heard_and_hears(buses):
+    a = buses()
+    a.send(msg(0x1))  # nobody there: no error (as on vcan)
+    b = buses()
+    a.send(msg(0x2))
+    b.send(msg(0x3))
+    assert [m.arbitration_id for m in drain(b)] == [0x2]
+    assert [m.arbitration_id for m in drain(a)] == [0x3]
+
+
+def test_members_joining_at_the_same_time_are_connected_exactly_once(chan):
+    opened: list[HostBus] = []
+    lock = threading.Lock()
+    barrier = threading.Barrier(6)
+
+    def join():
+        barrier.wait()
+        bus = HostBus(channel=chan)
+        with lock:
+            opened.append(bus)
+
+    threads = [threading.Thread(target=join) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    try:
+        assert [b.members for b in opened] == [5] * 6
+        opened[0].send(msg(0x55))
+        assert [len(drain(b)) for b in opened[1:]] == [1] * 5  # once each: no duplicate connection
+    finally:
+        for b in opened:
+            b.shutdown()
+
+
+def test_a_member_that_leaves_is_dropped_and_leaves_no_file(buses, chan):
+    a, b = buses(), buses()
+    b.shutdown()
+    a.send(msg(0x1))
+    assert a.members == 0
+    assert set(os.listdir(chan)) == {"generation", a._name}
+
+
+_CHILD = """
+import sys, time, can
+bus = can.Bus(interface="hostbus", channel=sys.argv[1])
+print("joined", flush=True)
+while True:
+    bus.recv(timeout=1.0)
+"""
+
+
+def test_a_member_killed_with_sigkill_does_not_stop_the_others(buses, chan):
+    a, b = buses(), buses()
+    child = subprocess.Popen([sys.executable, "-c", _CHILD, chan], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "joined"
+        assert a.members == 2
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=10)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    stale = f"{child.pid}-"
+    assert any(n.startswith(stale) for n in os.listdir(chan))  # a kill leaves its socket file
+    for i in range(100):
+        a.send(msg(0x100, bytes([i])))
+    assert [m.data[0] for m in drain(b)] == list(range(100))
+    assert a.members == 1 and a.stats.members_gone == 1
+    b.send(msg(0x200))
+    assert len(drain(a)) == 1
+    c = buses()  # the next member to join finds the dead one's file refusing and removes it
+    assert c.members == 2
+    assert not any(n.startswith(stale) for n in os.listdir(chan))
+
+
+def _raw_peer(bus: HostBus) -> socket.socket:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    s.connect(bus._path)
+    return s
+
+
+def _record(**over) -> bytes:
+    fields = dict(magic=frame.MAGIC, version=frame.VERSION, flags=0, can_id=0x123, n=2, sender=7, ts=1.0,
+                  data=b"ok")
+    fields.update(over)
+    return frame.HEADER.pack(fields["magic"], fields["version"], fields["flags"], fields["can_id"],
+                             fields["n"], fields["sender"], fields["ts"]) + fields["data"]
+
+
+GARBAGE = [
+    (b"", "size"),
+    (b"\x00" * 5, "size"),
+    (b"\xaa" * 300, "size"),
+    (_record(magic=b"XX"), "magic"),
+    (_record(version=2), "version"),
+    (_record(flags=0x40), "flags"),
+    (_record(flags=frame.FLAG_BRS), "flags"),
+    (_record()[:9] + b"\x01" + _record()[10:], "flags"),
+    (_record(n=3), "length"),
+    (_record(n=9, data=b"x" * 9), "length"),
+    (_record(can_id=0x800), "id"),
+    (_record(flags=frame.FLAG_EXTENDED, can_id=1 << 29), "id"),
+]
+
+
+def test_garbage_records_are_counted_by_reason_and_never_raise(buses):
+    a = buses()
+    raw = _raw_peer(a)
+    try:
+        for data, _ in GARBAGE:
+            raw.send(data)
+        raw.send(_record())  # a valid record behind the garbage still arrives
+        m = a.recv(timeout=2.0)
+        assert m is not None and (m.arbitration_id, bytes(m.data)) == (0x123, b"ok")
+        expected: dict[str, int] = {}
+        for _, reason in GARBAGE:
+            expected[reason] = expected.get(reason, 0) + 1
+        assert a.stats.malformed == expected
+        assert a.recv(timeout=0.0) is None
+        assert a.members == 1  # a zero-length record did not end the connection
+    finally:
+        raw.close()
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(min_size=0, max_size=120))
+def test_random_bytes_never_raise_out_of_recv(private_hostbus, data):
+    a = HostBus(channel=str(private_hostbus))
+    raw = _raw_peer(a)
+    try:
+        raw.send(data)
+        raw.send(_record())
+        got = [a.recv(timeout=1.0), a.recv(timeout=0.0)]
+        valid = [m for m in got if m is not None]
+        assert any(m.arbitration_id == 0x123 for m in valid)
+        assert a.stats.received + a.stats.malformed_total == 2 or data == _record()
+    finally:
+        raw.close()
+        a.shutdown()
+
+
+classic = st.builds(
+    lambda ext, can_id, data, rtr: can.Message(
+        arbitration_id=can_id % ((1 << 29) if ext else (1 << 11)), is_extended_id=ext,
+        is_remote_frame=rtr, data=b"" if rtr else data, dlc=len(data)),
+    st.booleans(), st.integers(0, (1 << 29) - 1), st.binary(max_size=8), st.booleans())
+fd = st.builds(
+    lambda ext, can_id, n, brs, esi, byte: can.Message(
+        arbitration_id=can_id % ((1 << 29) if ext else (1 << 11)), is_extended_id=ext, is_fd=True,
+        bitrate_switch=brs, error_state_indicator=esi, data=bytes([byte]) * n),
+    st.booleans(), st.integers(0, (1 << 29) - 1), st.sampled_from(sorted(frame.FD_LENGTHS)), st.booleans(),
+    st.booleans(), st.integers(0, 255))
+
+
+@settings(max_examples=200, deadline=None)
+@given(m=st.one_of(classic, fd))
+def test_record_round_trip_keeps_every_field(m):
+    rec = frame.encode(m, 42, fd_allowed=True)
+    buf = bytearray(frame.MAX_RECORD + 1)
+    buf[:len(rec)] = rec
+    out = frame.decode(buf, len(rec), "x", own_id=1)
+    assert isinstance(out, can.Message)
+    assert out.equals(m, timestamp_delta=None, check_channel=False, check_direction=False)
+    assert out.is_rx and out.channel == "x"
+
+
+@pytest.mark.parametrize("bad, why", [
+    (msg(0x800), "out of range"),
+    (msg(1 << 29, is_extended_id=True), "out of range"),
+    (can.Message(arbitration_id=1, is_extended_id=False, data=b"x" * 9, dlc=9), "0..8"),
+    (can.Message(arbitration_id=1, is_extended_id=False, is_fd=True, data=b"x" * 12), "fd=True"),
+])
+def test_frames_no_controller_could_send_are_refused(buses, bad, why):
+    a = buses()
+    with pytest.raises(can.CanOperationError, match=why):
+        a.send(bad)
+
+
+def test_fd_frames_need_fd_on_both_ends(buses):
+    a, b, c = buses(fd=True), buses(fd=True), buses()
+    a.send(can.Message(arbitration_id=1, is_extended_id=False, is_fd=True, data=b"y" * 64))
+    (m,) = drain(b)
+    assert m.is_fd and m.dlc == 64
+    assert drain(c) == [] and c.stats.fd_skipped == 1
+
+
+def test_a_full_queue_loses_frames_for_that_member_only_and_never_blocks(buses):
+    a, slow, fast = buses(), buses(), buses()
+    n = 2000
+    got_fast = 0
+    t0 = time.monotonic()
+    for i in range(n):
+        a.send(msg(0x1, bytes([i % 256])))
+        got_fast += len(drain(fast))
+    assert time.monotonic() - t0 < 60  # did not wait for the slow member (it never reads)
+    assert got_fast == n
+    queued = len(drain(slow))
+    assert a.stats.overruns == n - queued > 0
+    assert a.stats.sent == n
+
+
+def test_shut_down_bus_says_so(buses):
+    a = buses()
+    a.shutdown()
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        a.send(msg(1))
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        a.recv(timeout=0)
+
+
+# -- the channel directory ------------------------------------------------------------------------------
+
+
+def test_a_directory_others_can_use_is_refused_naming_it(tmp_path):
+    d = tmp_path / "open"
+    d.mkdir(mode=0o755)
+    d.chmod(0o755)
+    with pytest.raises(can.CanInitializationError) as err:
+        can.Bus(interface="hostbus", channel=str(d))
+    assert str(d) in str(err.value) and "0755" in str(err.value) and "chmod 700" in str(err.value)
+    with pytest.raises(BusError, match=str(d)):
+        busmod.open_bus(busmod.resolve("hostbus", str(d)))
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="chown to another user needs root")
+def test_a_directory_of_another_user_is_refused(tmp_path):
+    d = tmp_path / "theirs"
+    d.mkdir(mode=0o700)
+    os.chown(d, 65534, 65534)
+    with pytest.raises(BusError, match=f"{d}.*belongs to uid 65534"):
+        busmod.open_bus(busmod.resolve("hostbus", str(d)))
+
+
+_UNWRITABLE = """
+import os, sys
+from controller.errors import BusError
+from controller.link import bus as busmod, hostbus  # everything imported before dropping root
+spec = busmod.resolve("hostbus", sys.argv[1])
+spec.describe()
+if os.geteuid() == 0:
+    os.setgid(65534); os.setuid(65534)
+try:
+    busmod.open_bus(spec)
+except BusError as err:
+    print(err)
+"""
+
+
+def test_an_unwritable_directory_is_a_bus_error_naming_it():
+    """The owner without write permission (as root: checked as nobody, since root may write anywhere)."""
+    base = tempfile.mkdtemp(prefix="rths-hb-ro-")
+    d = os.path.join(base, "bus")
+    try:
+        os.mkdir(d, 0o700)
+        if os.geteuid() == 0:
+            os.chmod(base, 0o755)
+            os.chown(d, 65534, 65534)
+        os.chmod(d, 0o500)
+        out = subprocess.run([sys.executable, "-c", _UNWRITABLE, d], capture_output=True, text=True,
+                             timeout=60, env={**os.environ, "PYTHONPATH": os.getcwd()})
+    finally:
+        os.chmod(d, 0o700)
+        shutil.rmtree(base, ignore_errors=True)
+    assert f"cannot open {d}/generation: Permission denied" in out.stdout, out.stdout + out.stderr
+
+
+def test_a_channel_below_a_file_or_with_a_bad_name_is_named(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("")
+    with pytest.raises(BusError, match=f"cannot create the channel directory {f}/bus"):
+        busmod.open_bus(busmod.resolve("hostbus", str(f / "bus")))
+    with pytest.raises(can.CanInitializationError, match="expected a name"):
+        can.Bus(interface="hostbus", channel="../escape")
+    long_dir = tmp_path / ("d" * 100)
+    with pytest.raises(can.CanInitializationError, match="AF_UNIX allows 107"):
+        can.Bus(interface="hostbus", channel=str(long_dir))
