@@ -137,6 +137,22 @@ def test_a_frame_ends_a_long_wait_at_once(buses):
     assert elapsed < 2.5  # woken by the frame (at 0.05 s), not by the 5 s timeout
 
 
+def test_a_member_waiting_in_recv_hears_one_that_joins_during_the_wait(buses):
+    """The waiter is woken by the new connection itself, not only by a later generation check."""
+    b = buses()
+    result: list = []
+    waiter = threading.Thread(target=lambda: result.append(b.recv(timeout=5.0)))
+    t0 = time.perf_counter()
+    waiter.start()
+    time.sleep(0.05)
+    c = buses()
+    c.send(msg(0x321))
+    waiter.join()
+    elapsed = time.perf_counter() - t0
+    assert result[0] is not None and result[0].arbitration_id == 0x321
+    assert elapsed < 2.5  # not the 5 s timeout
+
+
 def test_a_member_that_joins_later_is_heard_and_hears(buses):
     a = buses()
     a.send(msg(0x1))  # nobody there: no error (as on vcan)
@@ -167,6 +183,41 @@ def test_members_joining_at_the_same_time_are_connected_exactly_once(chan):
         assert [b.members for b in opened] == [5] * 6
         opened[0].send(msg(0x55))
         assert [len(drain(b)) for b in opened[1:]] == [1] * 5  # once each: no duplicate connection
+    finally:
+        for b in opened:
+            b.shutdown()
+
+
+def test_joins_are_serialised_so_that_slow_joins_cannot_connect_twice(chan, monkeypatch):
+    """Each join binds, lists the directory and connects; with the listing slowed down, joins that were
+    not serialised would all bind first and then connect to each other both ways."""
+    from controller.link import hostbus
+
+    real_scandir = os.scandir
+
+    def slow_scandir(path):
+        time.sleep(0.05)
+        return real_scandir(path)
+
+    monkeypatch.setattr(hostbus.os, "scandir", slow_scandir)
+    opened: list[HostBus] = []
+    lock = threading.Lock()
+
+    def join():
+        bus = HostBus(channel=chan)
+        with lock:
+            opened.append(bus)
+
+    threads = [threading.Thread(target=join) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    monkeypatch.undo()
+    try:
+        assert [b.members for b in opened] == [3] * 4
+        opened[0].send(msg(0x56))
+        assert [len(drain(b)) for b in opened[1:]] == [1] * 3
     finally:
         for b in opened:
             b.shutdown()
