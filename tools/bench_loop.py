@@ -8,7 +8,7 @@ markdown row per run: period error p50/p99/p99.9/max, cycles more than 0.5 ms la
     python tools/bench_loop.py --rates 1000,2000 --duration 30 --repeat 3
     python tools/bench_loop.py --interface udp_multicast ...   (inside a private network namespace only)
 
-Everything runs on the embedded default bus (loopback hub here) unless --interface is given.
+Everything runs on the embedded default bus (the host bus here) unless --interface is given.
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@
 Used by the reliability suite (tests/reliability/test_fuzz_frames.py) and by people who want to see a
 controller and a rig survive a hostile bus:
 
-    python tools/fuzz_frames.py --count 20000                         # embedded default bus (hub here)
+    python tools/fuzz_frames.py --count 20000                         # embedded default bus (host bus here)
     python tools/fuzz_frames.py -i hub --hub-port 55001 --count 1000000 --seconds 200
     python tools/fuzz_frames.py -i socketcan -c vcan0 --mix bad_crc=1 --targets rig --rate 2000
 

@@ -63,6 +63,9 @@ MAX_SOCKET_PATH = 107  # sun_path holds 108 bytes with the terminating NUL
 _RECV_SIZE = frame.MAX_RECORD + 1  # one more: a longer (cut) record shows as too long
 _GONE = (errno.EPIPE, errno.ECONNRESET, errno.ENOTCONN, errno.ECONNREFUSED)
 _SEND_FLAGS = socket.MSG_NOSIGNAL
+# reads within one recv() that may return nothing (malformed records, joins, ends of file) before the
+# timeout is looked at again: a drain (timeout 0) reads past that many bad records at once
+_MAX_FRUITLESS_READS = 64
 
 
 @dataclass
@@ -170,8 +173,12 @@ class HostBus(can.BusABC):
         private_directory(self.directory)
         self._lock = threading.Lock()
         self._links: tuple[socket.socket, ...] = ()  # one connection per other member (+ own loop)
+        self._by_fd: dict[int, socket.socket] = {}
+        self._poll = select.poll()
+        self._wait_set: tuple[socket.socket, ...] = ()
         self._own_out: socket.socket | None = None
         self._rr = 0
+        self._accept_failed = False
         self._buf = bytearray(_RECV_SIZE)
         self._gen_fd, self._gen_map = self._open_generation()
         self._listen = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -185,7 +192,7 @@ class HostBus(can.BusABC):
             out.setblocking(False)
             back.setblocking(False)
             self._own_out = out
-            self._links += (back,)
+            self._set_links(self._links + (back,))
         self.channel_info = f"hostbus {self.directory} (member {self._name})"
         self._can_protocol = can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
@@ -224,7 +231,7 @@ class HostBus(can.BusABC):
                     sock = self._connect(entry.name)
                     if sock is not None:
                         links.append(sock)
-            self._links = tuple(links)
+            self._set_links(tuple(links))
             self._gen_map[0:8] = os.urandom(8)  # random, not +1: two bumps can never cancel out
         finally:
             fcntl.flock(self._gen_fd, fcntl.LOCK_UN)
@@ -266,19 +273,31 @@ class HostBus(can.BusABC):
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError as err:
-                    log.warning("hostbus: accept failed on %s: %s", self._path, err)
+                    if not self._accept_failed:
+                        log.warning("hostbus: accept failed on %s: %s", self._path, err)
+                    self._accept_failed = True
                     break
                 sock.setblocking(False)
                 new.append(sock)
             if new:
-                self._links += tuple(new)
+                self._set_links(self._links + tuple(new))
 
     def _drop(self, sock: socket.socket) -> None:
         with self._lock:
             if sock in self._links:
-                self._links = tuple(s for s in self._links if s is not sock)
+                self._set_links(tuple(s for s in self._links if s is not sock))
                 self.stats.members_gone += 1
         sock.close()
+
+    def _set_links(self, links: tuple[socket.socket, ...]) -> None:
+        """Install a new set of connections (with the lock held, or before anyone else can see it)."""
+        poll = select.poll()  # rebuilt: membership changes are rare, reads are not
+        for sock in (self._listen, *links):
+            poll.register(sock, select.POLLIN)
+        self._by_fd = {sock.fileno(): sock for sock in links}
+        self._wait_set = (self._listen, *links)
+        self._poll = poll
+        self._links = links
 
     @property
     def members(self) -> int:
@@ -315,55 +334,64 @@ class HostBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._is_shutdown:
             raise can.CanOperationError("hostbus: receive on a bus that has been shut down")
-        if self._gen_map[0:8] != self._gen_seen:
-            self._accept()
-        buf = self._buf
-        deadline = None
+        deadline = None if timeout is None else time.perf_counter() + timeout
+        fruitless = 0
         while True:
-            links = self._links
-            n = len(links)
-            got = False
-            for k in range(n):
-                sock = links[(self._rr + k) % n]
-                try:
-                    size = sock.recv_into(buf)
-                except BlockingIOError:
-                    continue
-                except OSError as err:
-                    if err.errno not in _GONE:
-                        raise can.CanOperationError(f"hostbus: receive failed: {err}", err.errno) from err
-                    size = 0
-                if size == 0 and self._at_end(sock):  # end of file: that member has gone
-                    self._drop(sock)
-                    got = True
-                    break
-                self._rr = (self._rr + k + 1) % n  # next time start after this one: no member starves
-                msg = frame.decode(buf, size, self.channel, self._sender_id)
-                if type(msg) is str:
-                    self._malformed(msg, size)
-                elif msg.is_fd and not self._fd:
-                    self.stats.fd_skipped += 1
-                else:
-                    self.stats.received += 1
+            # poll(0) says which members (or a new connection) have something: one system call, and
+            # cheaper than a read that fails with EAGAIN; it cannot wait precisely (whole milliseconds)
+            ready = self._poll.poll(0)
+            if ready:
+                msg = self._read_one(ready)
+                if msg is not None:
                     return msg, False
-                got = True
-                break
-            if got:
-                continue  # something was read but nothing to return: look again at once
-            if timeout is None:
+                # a new member, a malformed record, an end of file: look again at once, but a descriptor
+                # that stays ready and yields nothing (accept failing) must not hold a drain for ever
+                fruitless += 1
+                if fruitless < _MAX_FRUITLESS_READS:
+                    continue
+                if deadline is None:
+                    time.sleep(0.001)
+                    continue
+                if time.perf_counter() >= deadline:
+                    return None, False
+                continue
+            if deadline is None:
                 left = None
             else:
-                now = time.perf_counter()
-                if deadline is None:
-                    deadline = now + timeout
-                left = deadline - now
+                left = deadline - time.perf_counter()
                 if left <= 0.0:
                     return None, False
-            ready = select.select((*links, self._listen), (), (), left)[0]
-            if not ready:
-                return None, False
-            if self._listen in ready:
+            select.select(self._wait_set, (), (), left)  # microsecond timeout; poll(0) reads the result
+
+    def _read_one(self, ready: list[tuple[int, int]]) -> can.Message | None:
+        """Read one record from one of the ready descriptors, taking them in turn."""
+        self._rr += 1
+        fd = ready[self._rr % len(ready)][0]
+        sock = self._by_fd.get(fd)
+        if sock is None:
+            if fd == self._listen.fileno():
                 self._accept()
+            return None
+        try:
+            size = sock.recv_into(self._buf)
+        except BlockingIOError:
+            return None
+        except OSError as err:
+            if err.errno not in _GONE:
+                raise can.CanOperationError(f"hostbus: receive failed: {err}", err.errno) from err
+            size = 0
+        if size == 0 and self._at_end(sock):  # end of file: that member has gone
+            self._drop(sock)
+            return None
+        msg = frame.decode(self._buf, size, self.channel, self._sender_id)
+        if type(msg) is str:
+            self._malformed(msg, size)
+            return None
+        if msg.is_fd and not self._fd:
+            self.stats.fd_skipped += 1
+            return None
+        self.stats.received += 1
+        return msg
 
     @staticmethod
     def _at_end(sock: socket.socket) -> bool:

@@ -20,6 +20,7 @@ names the reason and never raises.
 """
 from __future__ import annotations
 
+import inspect
 import struct
 import time
 
@@ -72,11 +73,12 @@ def encode(msg: can.Message, sender_id: int, *, fd_allowed: bool) -> bytes:
         return packer.pack(MAGIC, VERSION, flags, can_id, n, sender_id, time.time(), bytes(msg.data))
 
 
-def decode(buf: bytearray, size: int, channel: str, own_id: int) -> can.Message | str:
-    """The frame in ``buf[:size]``, or the reason (one of :data:`REASONS`) it is malformed."""
+def diagnose(buf: bytearray, size: int) -> str | None:
+    """Why the record in ``buf[:size]`` is malformed (one of :data:`REASONS`), or None if it is valid.
+    The rules of the format, in full; :func:`decode` takes a shortcut built from them."""
     if size < _HDR or size > MAX_RECORD:
         return "size"
-    magic, version, flags, can_id, n, sender, ts = _unpack_header(buf)
+    magic, version, flags, can_id, n, _, _ = _unpack_header(buf)
     if magic != MAGIC:
         return "magic"
     if version != VERSION:
@@ -90,8 +92,53 @@ def decode(buf: bytearray, size: int, channel: str, own_id: int) -> can.Message 
         return "length"
     if can_id >= (_ID_LIMIT_WIDE if flags & (FLAG_EXTENDED | FLAG_ERROR) else _ID_LIMIT_STD):
         return "id"
-    return can.Message(timestamp=ts, arbitration_id=can_id, is_extended_id=bool(flags & FLAG_EXTENDED),
-                       is_remote_frame=bool(remote), is_error_frame=bool(flags & FLAG_ERROR),
-                       channel=channel, dlc=n, data=buf[_HDR:size], is_fd=bool(is_fd),
-                       is_rx=sender != own_id, bitrate_switch=bool(flags & FLAG_BRS),
-                       error_state_indicator=bool(flags & FLAG_ESI))
+    return None
+
+
+# The shortcut: bytes 0-3 (magic, version, flags) and 8-11 (length, reserved) of every valid header, as
+# one integer, mapped to what follows from them. Built by asking diagnose(), so both agree by construction.
+_WORDS = struct.Struct("<IIIId")  # bytes 0-3, arbitration id, bytes 8-11, sender, timestamp
+
+
+def _shortcut_table() -> dict[int, tuple]:
+    table = {}
+    probe = bytearray(MAX_RECORD)
+    for flags in range(KNOWN_FLAGS + 1):
+        for n in range(65):
+            size = _HDR + (0 if flags & FLAG_REMOTE else n)
+            HEADER.pack_into(probe, 0, MAGIC, VERSION, flags, 0, n, 0, 0.0)
+            if diagnose(probe, size) is None:
+                w0, _, w2, _, _ = _WORDS.unpack_from(probe)
+                limit = _ID_LIMIT_WIDE if flags & (FLAG_EXTENDED | FLAG_ERROR) else _ID_LIMIT_STD
+                table[w0 | w2 << 32] = (size, limit, n, bool(flags & FLAG_EXTENDED),
+                                        bool(flags & FLAG_REMOTE), bool(flags & FLAG_ERROR),
+                                        bool(flags & FLAG_FD), bool(flags & FLAG_BRS), bool(flags & FLAG_ESI))
+    return table
+
+
+_VALID_HEADERS = _shortcut_table()
+_unpack_words = _WORDS.unpack_from
+
+
+def decode(buf: bytearray, size: int, channel: str, own_id: int) -> can.Message | str:
+    """The frame in ``buf[:size]``, or the reason (one of :data:`REASONS`) it is malformed."""
+    if size < _HDR or size > MAX_RECORD:
+        return "size"
+    w0, can_id, w2, sender, ts = _unpack_words(buf)
+    entry = _VALID_HEADERS.get(w0 | w2 << 32)
+    if entry is None or size != entry[0] or can_id >= entry[1]:
+        return diagnose(buf, size) or "length"  # pragma: no branch - diagnose names every miss
+    _, _, n, ext, remote, err, fd, brs, esi = entry
+    if _POSITIONAL:  # a third of the time of keyword arguments (2.8 -> 0.9 us here)
+        return _Message(ts, can_id, ext, remote, err, channel, n, buf[_HDR:size], fd, sender != own_id,
+                        brs, esi)
+    return _Message(timestamp=ts, arbitration_id=can_id, is_extended_id=ext, is_remote_frame=remote,  # pragma: no cover
+                    is_error_frame=err, channel=channel, dlc=n, data=buf[_HDR:size], is_fd=fd,
+                    is_rx=sender != own_id, bitrate_switch=brs, error_state_indicator=esi)
+
+
+_Message = can.Message
+MESSAGE_ARGS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+                "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+# python-can's documented parameter order; should a release change it, keywords are used instead
+_POSITIONAL = tuple(inspect.signature(can.Message).parameters)[:len(MESSAGE_ARGS)] == MESSAGE_ARGS

@@ -301,8 +301,8 @@ def test_garbage_records_are_counted_by_reason_and_never_raise(buses):
     try:
         for data, _ in GARBAGE:
             raw.send(data)
-        raw.send(_record())  # a valid record behind the garbage still arrives
-        m = a.recv(timeout=2.0)
+        raw.send(_record())  # a valid record behind the garbage still arrives, in the same drain
+        m = a.recv(timeout=0.0)
         assert m is not None and (m.arbitration_id, bytes(m.data)) == (0x123, b"ok")
         expected: dict[str, int] = {}
         for _, reason in GARBAGE:
@@ -354,6 +354,32 @@ def test_record_round_trip_keeps_every_field(m):
     assert isinstance(out, can.Message)
     assert out.equals(m, timestamp_delta=None, check_channel=False, check_direction=False)
     assert out.is_rx and out.channel == "x"
+
+
+@settings(max_examples=400, deadline=None)
+@given(magic=st.sampled_from([frame.MAGIC, b"HC", b"\x00\x00"]), version=st.sampled_from([1, 0, 2, 255]),
+       flags=st.integers(0, 255), can_id=st.sampled_from([0, 0x7FF, 0x800, (1 << 29) - 1, 1 << 29, 2**32 - 1]),
+       n=st.sampled_from([0, 1, 8, 9, 12, 13, 64, 65, 255]), reserved=st.sampled_from([b"\0\0\0", b"\0\1\0"]),
+       extra=st.integers(-2, 2))
+def test_the_decoding_shortcut_agrees_with_the_full_rules(magic, version, flags, can_id, n, reserved, extra):
+    """decode() looks valid headers up in a table; diagnose() spells out every rule. Same verdicts."""
+    head = bytearray(frame.HEADER.pack(magic, version, flags, can_id, n, 3, 2.0))
+    head[9:12] = reserved
+    size = max(0, min(frame.MAX_RECORD + 1, frame.HEADER.size + (0 if flags & frame.FLAG_REMOTE else n) + extra))
+    buf = bytearray(frame.MAX_RECORD + 1)
+    buf[:len(head)] = head
+    out = frame.decode(buf, size, "x", own_id=1)
+    reason = frame.diagnose(buf, size)
+    if reason is None:
+        assert isinstance(out, can.Message) and out.arbitration_id == can_id and out.dlc == n
+    else:
+        assert out == reason
+
+
+def test_decoding_uses_python_cans_positional_order():
+    """The fast path builds Messages positionally; it is on with the python-can installed here, and the
+    round trip above goes through it."""
+    assert frame._POSITIONAL
 
 
 @pytest.mark.parametrize("bad, why", [
