@@ -24,9 +24,10 @@ connection itself. A member that leaves or is killed (SIGKILL too) closes its co
 the others see end-of-file or ``EPIPE`` and drop it; its socket file, left behind by a kill, is removed
 by the next member that finds it refusing connections once its process is gone.
 
-``recv(timeout)`` waits with ``select`` (microsecond timeouts; ``poll``, ``epoll`` and socket timeouts
-round up to whole milliseconds in CPython 3.11); ``recv(timeout=0)`` is one non-blocking read per
-member. A malformed record (:mod:`controller.link.hostbus_frame`) is counted in :attr:`HostBus.stats`
+``recv`` asks a ``poll`` set with timeout 0 which members have something (one system call, cheaper
+than a read failing with ``EAGAIN``), reads one record, and waits, if it must, in ``select``
+(microsecond timeouts; ``poll``, ``epoll`` and socket timeouts round up to whole milliseconds in CPython
+3.11): ``recv(timeout=0)`` never waits. A malformed record (:mod:`controller.link.hostbus_frame`) is counted in :attr:`HostBus.stats`
 by reason and dropped; ``recv`` never raises for it. ``send`` never blocks: a member whose queue is full
 (about 278 frames, its connection's socket buffer) loses that frame, counted in ``stats.overruns``.
 """
@@ -172,7 +173,8 @@ class HostBus(can.BusABC):
             private_directory(self.directory.parent)
         private_directory(self.directory)
         self._lock = threading.Lock()
-        self._links: tuple[socket.socket, ...] = ()  # one connection per other member (+ own loop)
+        self._links: tuple[socket.socket, ...] = ()  # read: one connection per other member (+ own loop)
+        self._tx: tuple[socket.socket, ...] = ()     # send: the connections of members still there
         self._by_fd: dict[int, socket.socket] = {}
         self._poll = select.poll()
         self._wait_set: tuple[socket.socket, ...] = ()
@@ -192,7 +194,7 @@ class HostBus(can.BusABC):
             out.setblocking(False)
             back.setblocking(False)
             self._own_out = out
-            self._set_links(self._links + (back,))
+            self._set_links(self._links + (back,), self._tx + (out,))
         self.channel_info = f"hostbus {self.directory} (member {self._name})"
         self._can_protocol = can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
@@ -225,13 +227,14 @@ class HostBus(can.BusABC):
                     f"hostbus: cannot create the socket {self._path}: {err.strerror or err}") from err
             self._listen.setblocking(False)
             self._gen_seen = self._gen_map[0:8]
-            links = []
-            for entry in os.scandir(self.directory):
-                if entry.name != self._name and _MEMBER_NAME.fullmatch(entry.name):
-                    sock = self._connect(entry.name)
-                    if sock is not None:
-                        links.append(sock)
-            self._set_links(tuple(links))
+            try:
+                names = [e.name for e in os.scandir(self.directory)
+                         if e.name != self._name and _MEMBER_NAME.fullmatch(e.name)]
+            except OSError as err:
+                raise can.CanInitializationError(
+                    f"hostbus: cannot list {self.directory}: {err.strerror or err}") from err
+            links = [sock for sock in map(self._connect, names) if sock is not None]
+            self._set_links(tuple(links), tuple(links))
             self._gen_map[0:8] = os.urandom(8)  # random, not +1: two bumps can never cancel out
         finally:
             fcntl.flock(self._gen_fd, fcntl.LOCK_UN)
@@ -280,17 +283,35 @@ class HostBus(can.BusABC):
                 sock.setblocking(False)
                 new.append(sock)
             if new:
-                self._set_links(self._links + tuple(new))
+                self._set_links(self._links + tuple(new), self._tx + tuple(new))
 
     def _drop(self, sock: socket.socket) -> None:
+        """Forget a member that has gone (read to its end of file)."""
         with self._lock:
             if sock in self._links:
-                self._set_links(tuple(s for s in self._links if s is not sock))
+                self._set_links(tuple(s for s in self._links if s is not sock),
+                                tuple(s for s in self._tx if s is not sock))
                 self.stats.members_gone += 1
         sock.close()
 
-    def _set_links(self, links: tuple[socket.socket, ...]) -> None:
-        """Install a new set of connections (with the lock held, or before anyone else can see it)."""
+    def _gone_on_send(self, sock: socket.socket) -> None:
+        """A send found the member gone. Frames it sent before it went may still be queued here: they
+        stay readable (as frames on a wire before a node failed reached every node) until the end of
+        file, where :meth:`_drop` forgets it; with nothing queued it is forgotten now."""
+        try:
+            queued = sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
+        except BlockingIOError:
+            queued = True  # no end of file yet: the reader will see it
+        except OSError:
+            queued = False
+        if not queued:
+            self._drop(sock)
+            return
+        with self._lock:
+            self._set_links(self._links, tuple(s for s in self._tx if s is not sock))
+
+    def _set_links(self, links: tuple[socket.socket, ...], tx: tuple[socket.socket, ...]) -> None:
+        """Install new sets of connections (with the lock held, or before anyone else can see them)."""
         poll = select.poll()  # rebuilt: membership changes are rare, reads are not
         for sock in (self._listen, *links):
             poll.register(sock, select.POLLIN)
@@ -298,13 +319,14 @@ class HostBus(can.BusABC):
         self._wait_set = (self._listen, *links)
         self._poll = poll
         self._links = links
+        self._tx = tx
 
     @property
     def members(self) -> int:
         """How many other members this instance is connected to."""
         if self._gen_map[0:8] != self._gen_seen:
             self._accept()
-        return len(self._links) - (self._own_out is not None)
+        return len(self._tx) - (self._own_out is not None)
 
     # -- frames ---------------------------------------------------------------------------------------
 
@@ -316,15 +338,14 @@ class HostBus(can.BusABC):
         if self._gen_map[0:8] != self._gen_seen:
             self._accept()
         record = frame.encode(msg, self._sender_id, fd_allowed=self._fd)
-        own = self._own_out
-        for sock in (self._links if own is None else (*self._links, own)):
+        for sock in self._tx:
             try:
                 sock.send(record, _SEND_FLAGS)
             except BlockingIOError:
                 self.stats.overruns += 1
             except OSError as err:
-                if err.errno in _GONE:
-                    self._drop(sock)
+                if err.errno in _GONE or err.errno == errno.EBADF:  # EBADF: closed by a reader thread
+                    self._gone_on_send(sock)
                 elif err.errno == errno.ENOBUFS:
                     self.stats.overruns += 1
                 else:
@@ -361,7 +382,10 @@ class HostBus(can.BusABC):
                 left = deadline - time.perf_counter()
                 if left <= 0.0:
                     return None, False
-            select.select(self._wait_set, (), (), left)  # microsecond timeout; poll(0) reads the result
+            try:
+                select.select(self._wait_set, (), (), left)  # microsecond timeout; poll(0) reads it
+            except (ValueError, OSError):
+                pass  # a connection closed by another thread meanwhile: look again with the new set
 
     def _read_one(self, ready: list[tuple[int, int]]) -> can.Message | None:
         """Read one record from one of the ready descriptors, taking them in turn."""
@@ -377,6 +401,8 @@ class HostBus(can.BusABC):
         except BlockingIOError:
             return None
         except OSError as err:
+            if err.errno == errno.EBADF:  # closed by a sender thread that found the member gone
+                return None
             if err.errno not in _GONE:
                 raise can.CanOperationError(f"hostbus: receive failed: {err}", err.errno) from err
             size = 0
@@ -412,7 +438,7 @@ class HostBus(can.BusABC):
 
     def _close_all(self) -> None:
         with self._lock:
-            links, self._links = self._links, ()
+            links, self._links, self._tx = self._links, (), ()
         for sock in (*links, self._listen, *((self._own_out,) if self._own_out else ())):
             sock.close()
         try:

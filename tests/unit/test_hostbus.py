@@ -234,6 +234,8 @@ def test_a_member_that_leaves_is_dropped_and_leaves_no_file(buses, chan):
 _CHILD = """
 import sys, time, can
 bus = can.Bus(interface="hostbus", channel=sys.argv[1])
+for i in range(10):
+    bus.send(can.Message(arbitration_id=0x77, data=[i], is_extended_id=False))
 print("joined", flush=True)
 while True:
     bus.recv(timeout=1.0)
@@ -255,14 +257,60 @@ def test_a_member_killed_with_sigkill_does_not_stop_the_others(buses, chan):
     stale = f"{child.pid}-"
     assert any(n.startswith(stale) for n in os.listdir(chan))  # a kill leaves its socket file
     for i in range(100):
-        a.send(msg(0x100, bytes([i])))
-    assert [m.data[0] for m in drain(b)] == list(range(100))
-    assert a.members == 1 and a.stats.members_gone == 1
+        a.send(msg(0x100, bytes([i])))  # the first send finds it gone
+    assert [m.data[0] for m in drain(b) if m.arbitration_id == 0x100] == list(range(100))
+    assert a.members == 1
+    # what it sent before it was killed is not lost, although a found it gone before reading
     b.send(msg(0x200))
-    assert len(drain(a)) == 1
+    got = drain(a)
+    assert [m.data[0] for m in got if m.arbitration_id == 0x77] == list(range(10))
+    assert [m.arbitration_id for m in got if m.arbitration_id != 0x77] == [0x200]
+    assert a.stats.members_gone == 1
     c = buses()  # the next member to join finds the dead one's file refusing and removes it
     assert c.members == 2
     assert not any(n.startswith(stale) for n in os.listdir(chan))
+
+
+def test_a_reader_thread_and_a_sender_survive_members_coming_and_going(buses, chan):
+    """python-can's Notifier receives in a thread while the program sends: members that leave or die
+    meanwhile are dropped by whichever thread sees it first, and neither thread gets an error."""
+    a = buses()
+    errors: list[BaseException] = []
+    got = []
+    stop = threading.Event()
+
+    def reader():
+        try:
+            while not stop.is_set():
+                m = a.recv(timeout=0.002)
+                if m is not None:
+                    got.append(m.arbitration_id)
+        except BaseException as err:  # noqa: BLE001 - the test reports it
+            errors.append(err)
+
+    t = threading.Thread(target=reader)
+    t.start()
+    try:
+        for round_ in range(20):
+            others = [HostBus(channel=chan) for _ in range(2)]
+            for i in range(20):
+                a.send(msg(0x100 + i))
+                others[i % 2].send(msg(0x200))
+            others[0].shutdown()
+            for i in range(5):
+                a.send(msg(0x300))
+            others[1]._close_all()  # gone without a word (as a killed process)
+            a.send(msg(0x400))
+            others[1]._is_shutdown = True
+    except BaseException as err:  # noqa: BLE001
+        errors.append(err)
+    finally:
+        stop.set()
+        t.join()
+    got += [m.arbitration_id for m in drain(a)]  # what the reader had not read yet
+    assert errors == []
+    assert got.count(0x200) == 20 * 20  # a member's frames stay readable after it has gone
+    assert a.members == 0
 
 
 def _raw_peer(bus: HostBus) -> socket.socket:
