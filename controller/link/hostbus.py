@@ -405,7 +405,8 @@ class HostBus(can.BusABC):
                 return None
             if err.errno not in _GONE:
                 raise can.CanOperationError(f"hostbus: receive failed: {err}", err.errno) from err
-            size = 0
+            self._drop(sock)  # reset: gone, and nothing of it left to read (errors come after data)
+            return None
         if size == 0 and self._at_end(sock):  # end of file: that member has gone
             self._drop(sock)
             return None
