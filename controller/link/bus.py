@@ -53,7 +53,7 @@ class BusSpec:
         if self.interface == HUB:
             return f"loopback hub ws://127.0.0.1:{self.hub_port}/ ({self.origin})"
         if self.interface == HOSTBUS:
-            from controller.link.hostbus import channel_directory
+            from controller.link.hostbus_channel import channel_directory
 
             try:
                 where = str(channel_directory(self.channel or DEFAULT_HOSTBUS_CHANNEL))
@@ -107,7 +107,7 @@ def hostbus_channel_from_env(default: str = DEFAULT_HOSTBUS_CHANNEL) -> str:
     raw = os.environ.get(HOSTBUS_CHANNEL_ENV)
     if raw is None or raw == "":
         return default
-    from controller.link.hostbus import channel_directory
+    from controller.link.hostbus_channel import channel_directory
 
     try:
         channel_directory(raw)

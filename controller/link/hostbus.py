@@ -16,20 +16,19 @@ hub costs two more wake-ups and a JSON/websocket encoding per frame). Nothing le
 records rather than datagrams to a path (a queue of 11 frames per receiver), UDP, multicast or shared
 memory: docs/hostbus.md.
 
-Joins are serialised by an ``flock`` on the channel's ``generation`` file (so two members starting at
-once cannot connect to each other twice); a joiner then writes a new random value into that 8-byte file,
-which every member has mapped into memory. ``send`` and ``recv`` compare it (a memory read, no system
-call) and accept the new connections only when it changed; a member waiting in ``recv`` is woken by the
-connection itself. A member that leaves or is killed (SIGKILL too) closes its connections in the kernel:
-the others see end-of-file or ``EPIPE`` and drop it; its socket file, left behind by a kill, is removed
-by the next member that finds it refusing connections once its process is gone.
+Joins are serialised by an ``flock`` on the channel's ``generation`` file (two members starting at once
+cannot connect to each other twice); the joiner then writes a new random value into that 8-byte file,
+which every member has mapped into memory: ``send`` compares it (a memory read, no system call) and
+accepts new connections only when it changed; ``recv`` sees them on its listening socket. A member that
+leaves or is killed (SIGKILL too) has its connections closed by the kernel: the others read what it sent
+before, then end-of-file, and forget it; the socket file a kill leaves is removed by the next member
+that finds it refusing connections once its process is gone.
 
-``recv`` asks a ``poll`` set with timeout 0 which members have something (one system call, cheaper
-than a read failing with ``EAGAIN``), reads one record, and waits, if it must, in ``select``
-(microsecond timeouts; ``poll``, ``epoll`` and socket timeouts round up to whole milliseconds in CPython
-3.11): ``recv(timeout=0)`` never waits. A malformed record (:mod:`controller.link.hostbus_frame`) is counted in :attr:`HostBus.stats`
-by reason and dropped; ``recv`` never raises for it. ``send`` never blocks: a member whose queue is full
-(about 278 frames, its connection's socket buffer) loses that frame, counted in ``stats.overruns``.
+``recv`` asks a ``poll`` set with timeout 0 which connections have something (cheaper than a read that
+fails with ``EAGAIN``) and waits, if it must, in ``select`` (microseconds; ``poll``, ``epoll`` and socket
+timeouts round up to whole milliseconds in CPython 3.11). A malformed record is counted in
+:attr:`HostBus.stats` by reason and dropped, never raised. ``send`` never blocks: a member whose queue
+is full (~278 frames) loses that frame, counted in ``stats.overruns``. Details: docs/hostbus.md.
 """
 from __future__ import annotations
 
@@ -41,8 +40,6 @@ import os
 import re
 import select
 import socket
-import stat
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -53,13 +50,14 @@ import can
 from can.typechecking import CanFilters
 
 from controller.link import hostbus_frame as frame
+from controller.link.hostbus_channel import (channel_directory, default_root, pid_alive,
+                                             private_directory)
 
 log = logging.getLogger(__name__)
 
 GENERATION_FILE = "generation"
 SOCKET_SUFFIX = ".sock"
 _MEMBER_NAME = re.compile(r"(\d+)-[0-9a-f]{8}\.sock")
-_CHANNEL_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 MAX_SOCKET_PATH = 107  # sun_path holds 108 bytes with the terminating NUL
 _RECV_SIZE = frame.MAX_RECORD + 1  # one more: a longer (cut) record shows as too long
 _GONE = (errno.EPIPE, errno.ECONNRESET, errno.ENOTCONN, errno.ECONNREFUSED)
@@ -83,61 +81,6 @@ class HostBusStats:
     @property
     def malformed_total(self) -> int:
         return sum(self.malformed.values())
-
-
-def default_root() -> Path:
-    """Where named channels live: ``$XDG_RUNTIME_DIR/rths-hostbus``, else ``<tmp>/rths-hostbus-<uid>``."""
-    xdg = os.environ.get("XDG_RUNTIME_DIR")
-    if xdg and os.path.isabs(xdg) and os.path.isdir(xdg):
-        return Path(xdg) / "rths-hostbus"
-    return Path(tempfile.gettempdir()) / f"rths-hostbus-{os.geteuid()}"
-
-
-def channel_directory(channel: Any) -> Path:
-    """The directory of ``channel``: an absolute path as it is, a name under :func:`default_root`."""
-    name = str(channel)
-    if os.path.isabs(name):
-        return Path(name)
-    if not _CHANNEL_NAME.fullmatch(name):
-        raise can.CanInitializationError(
-            f"hostbus channel: expected a name of letters, digits, '_', '.', '-' (at most 64) or an "
-            f"absolute directory path, got {name!r}")
-    return default_root() / name
-
-
-def private_directory(path: Path) -> None:
-    """Create ``path`` (mode 0700) if missing; insist that it is our directory and nobody else's."""
-    try:
-        os.mkdir(path, 0o700)
-    except FileExistsError:
-        pass
-    except OSError as err:
-        raise can.CanInitializationError(
-            f"hostbus: cannot create the channel directory {path}: {err.strerror or err}") from err
-    st = os.lstat(path)
-    if not stat.S_ISDIR(st.st_mode):
-        raise can.CanInitializationError(
-            f"hostbus: {path} is not a directory (a symlink or a file); remove it or choose another "
-            f"channel")
-    if st.st_uid != os.geteuid():
-        raise can.CanInitializationError(
-            f"hostbus: directory {path} belongs to uid {st.st_uid}, expected uid {os.geteuid()} (this "
-            f"user); remove it or choose another channel")
-    mode = stat.S_IMODE(st.st_mode)
-    if mode & 0o077:
-        raise can.CanInitializationError(
-            f"hostbus: directory {path} has mode {mode:04o}, expected 0700 (group or others could "
-            f"inject frames); fix it with `chmod 700 {path}` or choose another channel")
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class HostBus(can.BusABC):
@@ -257,7 +200,7 @@ class HostBus(can.BusABC):
     def _remove_if_stale(self, name: str) -> None:
         """Remove a socket file nobody listens on, once the process that made it is gone."""
         m = _MEMBER_NAME.fullmatch(name)
-        if m is None or _pid_alive(int(m.group(1))):
+        if m is None or pid_alive(int(m.group(1))):
             return
         try:
             os.unlink(self.directory / name)
@@ -403,9 +346,13 @@ class HostBus(can.BusABC):
         except OSError as err:
             if err.errno == errno.EBADF:  # closed by a sender thread that found the member gone
                 return None
+            if err.errno == errno.ECONNRESET:
+                # the member went with frames of ours unread: the kernel says so once, before the
+                # frames it had sent us, which the next reads return, and then end of file
+                return None
             if err.errno not in _GONE:
                 raise can.CanOperationError(f"hostbus: receive failed: {err}", err.errno) from err
-            self._drop(sock)  # reset: gone, and nothing of it left to read (errors come after data)
+            self._drop(sock)
             return None
         if size == 0 and self._at_end(sock):  # end of file: that member has gone
             self._drop(sock)

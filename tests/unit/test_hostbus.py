@@ -271,6 +271,20 @@ def test_a_member_killed_with_sigkill_does_not_stop_the_others(buses, chan):
     assert not any(n.startswith(stale) for n in os.listdir(chan))
 
 
+def test_frames_of_a_member_that_died_with_ours_unread_are_all_read(buses):
+    """The kernel reports ECONNRESET before the frames the dead member had sent: they are read, not
+    dropped, and nothing is counted as malformed."""
+    a, b = buses(), buses()
+    for i in range(3):
+        a.send(msg(0x10 + i))  # b never reads these
+    for i in range(5):
+        b.send(msg(0x20, bytes([i])))
+    b._close_all()  # gone without a word, as a killed process
+    b._is_shutdown = True
+    assert [m.data[0] for m in drain(a)] == list(range(5))
+    assert a.stats.malformed == {} and a.stats.members_gone == 1 and a.members == 0
+
+
 def test_a_reader_thread_and_a_sender_survive_members_coming_and_going(buses, chan):
     """python-can's Notifier receives in a thread while the program sends: members that leave or die
     meanwhile are dropped by whichever thread sees it first, and neither thread gets an error."""
@@ -500,7 +514,7 @@ def test_a_directory_of_another_user_is_refused(tmp_path):
 _UNWRITABLE = """
 import os, sys
 from controller.errors import BusError
-from controller.link import bus as busmod, hostbus  # everything imported before dropping root
+from controller.link import bus as busmod, hostbus, hostbus_channel  # all imported before dropping root
 spec = busmod.resolve("hostbus", sys.argv[1])
 spec.describe()
 if os.geteuid() == 0:
