@@ -171,6 +171,11 @@ class RigNode:
         self.faults = faults or FaultPlan()
         self._now_ns = clock_ns
         self._lockstep = settings.clock == "lockstep"
+        # Frame timestamps (python-can: epoch seconds, set by the transport on receipt or send) are
+        # mapped onto the wall clock only when that clock is the real one (tests inject a fake one).
+        self._stamps = clock_ns is time.perf_counter_ns
+        self._epoch_minus_wall_ns = time.time_ns() - time.perf_counter_ns()
+        self._last_arrival_ns = 0
         self._period_ns = int(round(settings.period_s * _NS))
         self._status_period_ns = int(round(settings.status_period_s * _NS))
         self._hyd_period_ns = settings.hydraulics_every * self._period_ns
@@ -243,17 +248,36 @@ class RigNode:
             self._fault(F_INTERNAL)
             frame = None
         now = self._now_ns()
+        at = now if frame is None or self._lockstep else self._arrival_ns(frame, now)
         if not self._lockstep:
-            self._advance_realtime(now)
+            self._advance_realtime(at)
         if frame is not None:
             self._count_bits(len(frame.data))
-            self._handle(frame, now)
+            self._handle(frame, at)
         self._watchdog(now)
         hyd_due = self._silent_hydraulics_due_ns()
         if hyd_due is not None and now >= hyd_due:
             self._send_hydraulics()
         self._status(now)
         self._flush()
+
+    def _arrival_ns(self, frame: can.Message, now_ns: int) -> int:
+        """When ``frame`` reached the rig, on the wall clock (real time).
+
+        A rig process that was descheduled for a few ms finds several commands queued. A real rig
+        would have applied each when it arrived, so the physics is integrated up to each command's
+        arrival (its transport timestamp) and not up to the moment this process woke up: a stall of
+        the simulator is not a stall of the simulated hydraulics. The answers still leave late, as
+        they would from a late node. Without a usable timestamp (none, in the future, older than
+        ``max_catch_up_s``, or before the previous frame's) the frame counts as arriving now.
+        """
+        if not self._stamps or not frame.timestamp:
+            return now_ns
+        at = int(frame.timestamp * 1e9) - self._epoch_minus_wall_ns
+        if at > now_ns or now_ns - at > self.s.max_catch_up_s * _NS or at < self._last_arrival_ns:
+            return now_ns
+        self._last_arrival_ns = at
+        return at
 
     def shutdown(self) -> None:
         """Valve to null, a last status, final figures."""

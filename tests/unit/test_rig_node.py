@@ -522,3 +522,44 @@ def test_lockstep_is_bit_reproducible_for_a_seed():
     a, b, c = payloads(9), payloads(9), payloads(10)
     assert a == b
     assert a != c  # the seed does reach the noise and the fault draws
+
+
+class _TimedPlant(FakePlant):
+    """Records (valve, duration) of every advance."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.advances: list[tuple[float, float]] = []
+
+    def advance(self, valve_v: float, duration_s: float) -> None:
+        self.advances.append((valve_v, duration_s))
+
+
+def test_realtime_physics_follows_command_arrival_not_the_rigs_wake_up():
+    """A rig process that wakes late finds commands queued; the physics between them is integrated
+    up to each command's transport timestamp, with the command that was in force then."""
+    ctrl = Link("RTHS")
+    bus = FakeBus(Clock())  # its clock is not used: the node runs on the real wall clock here
+    plant = _TimedPlant()
+    node = RigNode(bus, Link("RIG"), plant, NodeSettings(watchdog_timeout_s=1.0))
+    node.start()
+    node.state = rn.RUNNING
+    t0 = time.time()
+    # two commands that arrived 30 ms and 20 ms after the node started, handled only now (60 ms)
+    while time.time() < t0 + 0.06:
+        pass
+    for i, (volts, at_s) in enumerate(((2.0, 0.03), (-3.0, 0.02 + 0.03))):
+        msg = ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": volts, "cycle_count": i})
+        msg.timestamp = t0 + at_s
+        bus.inbox.append(msg)
+    node.poll(0.0)
+    node.poll(0.0)
+    node.poll(0.0)
+    held = {0: 0.0, 2: 0.0, -3: 0.0}
+    for valve, dur in plant.advances:
+        held[round(valve)] += dur  # the command arrives quantised (0.3 mV/LSB)
+    # 0 V until the first arrival (30 ms), 2 V for the 20 ms until the second, then -3 V; the
+    # tolerance is the plant's internal step (the node integrates whole steps) plus the timestamp's
+    # float resolution
+    assert held[0] == pytest.approx(0.03, abs=2e-4)
+    assert held[2] == pytest.approx(0.02, abs=2e-4)
