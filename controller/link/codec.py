@@ -4,12 +4,17 @@ Both processes import this module; ``dbc/rths.dbc`` (installed as ``rths_dbc``) 
 layout lives. Encoding is strict (cantools checks every value against the DBC range). Receiving never
 raises: every frame lands in exactly one class of :data:`FRAME_CLASSES` and is counted.
 
-E2E profile 2 is computed by ``cantools.autosar`` (CRC-8/AUTOSAR over bytes 1..7 plus the message's data
+E2E profile 2 is defined by ``cantools.autosar`` (CRC-8/AUTOSAR over bytes 1..7 plus the message's data
 ID, which the DBC gives as the message attribute ``E2E_DataID``). The alive counter is the 4-bit signal
 ``e2e_counter`` in the low nibble of byte 1, the CRC the signal ``e2e_crc`` in byte 0.
+
+Per message, :class:`Link` compiles a codec from the DBC once (:mod:`controller.link.compiled`: shifts,
+masks and a CRC table, bit-exact to cantools and tested against it); a message it cannot compile
+(big-endian, multiplexed, float signals, not 8 bytes) goes through cantools itself.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +25,9 @@ import cantools
 from cantools.autosar import apply_profile2_crc, check_profile2_crc
 
 from controller.errors import DbcError
+from controller.link.compiled import CompiledMessage, describe_bad_value, unsupported_reason
+
+log = logging.getLogger(__name__)
 
 # Every received frame is put in exactly one of these classes (the order is the order of the checks).
 VALID = "valid"
@@ -113,6 +121,12 @@ class _MsgInfo:
     msg: Any
     data_id: int
     ranges: list[tuple[str, float, float, frozenset[int] | None]]
+    own: bool  # sent by this node: classified not_for_us on receipt
+    # cantools' name/frame_id/length are properties: read once, not per frame
+    name: str = ""
+    frame_id: int = 0
+    length: int = 0
+    compiled: CompiledMessage | None = None  # None: cantools encodes and decodes this message
     tx_counter: int = 0
     rx_counter: int | None = None
     rx_newest_ns: int | None = None
@@ -151,10 +165,13 @@ class Link:
     resync_after_s:
         A message whose newest valid frame is older than this accepts any counter on its next frame
         (a restarted sender must not look like a counter jump forever).
+    compiled:
+        Use the codec compiled from the DBC where it can (default). ``False`` runs every message through
+        cantools: the reference the compiled codec is tested and benchmarked against.
     """
 
     def __init__(self, node: str, db: cantools.database.can.Database | None = None, *,
-                 resync_after_s: float = 0.5):
+                 resync_after_s: float = 0.5, compiled: bool = True):
         if node not in ("RTHS", "RIG"):
             raise ValueError(f"expected node 'RTHS' or 'RIG', got {node!r}")
         self.node = node
@@ -162,6 +179,8 @@ class Link:
         self.resync_after_ns = int(resync_after_s * 1e9)
         self._by_id: dict[int, _MsgInfo] = {}
         self._by_name: dict[str, _MsgInfo] = {}
+        #: messages that go through cantools instead of the compiled codec, and why
+        self.fallback_reasons: dict[str, str] = {}
         for msg in self.db.messages:
             data_id = _data_id(msg)
             ranges = []
@@ -175,11 +194,19 @@ class Link:
                 hi = math.inf if sig.maximum is None else float(sig.maximum) + slack
                 choices = frozenset(int(k) for k in sig.choices) if sig.choices else None
                 ranges.append((sig.name, lo, hi, choices))
-            info = _MsgInfo(msg, data_id if data_id is not None else 0, ranges)
+            info = _MsgInfo(msg, data_id if data_id is not None else 0, ranges, SENDER.get(msg.name) == node,
+                            msg.name, msg.frame_id, msg.length)
+            reason = unsupported_reason(msg, E2E_CRC, E2E_COUNTER) if compiled else "compiled codec switched off"
+            if reason is None and not 0 <= info.data_id <= 255:
+                reason = f"E2E data ID {info.data_id} is not one byte"
+            if reason is None:
+                info.compiled = CompiledMessage(msg, info.data_id, ranges, E2E_CRC, E2E_COUNTER)
+            else:
+                self.fallback_reasons[msg.name] = reason
+                log.debug("message %s is encoded and decoded by cantools: %s", msg.name, reason)
             self._by_id[msg.frame_id] = info
             self._by_name[msg.name] = info
         self.reset_stats()
-        self._own = {name for name, sender in SENDER.items() if sender == node}
 
     def reset_stats(self) -> None:
         """Zero every counter (sequence state and freshness are kept)."""
@@ -193,23 +220,38 @@ class Link:
         """A protected frame of message ``name``: next alive counter, strict encoding, profile-2 CRC.
 
         ``counter`` forces the alive counter without advancing it (fault injection: a frozen counter).
-        Raises ``cantools`` errors (wrapped by callers) if a value is outside the DBC range: sending an
+        Raises what cantools' strict encoding raises (``cantools.database.EncodeError`` for a value outside
+        the DBC range or a missing or unknown signal, ``OverflowError`` for one outside the signal's raw
+        bits, ``ValueError`` for NaN), its message naming the signal, the value and the range: sending an
         out-of-range value is a programming error on our side, never silently clipped.
         """
         info = self._by_name[name]
         if counter is None:
             counter = info.tx_counter
             info.tx_counter = (counter + 1) % COUNTER_MODULO
+        comp = info.compiled
+        protected = comp.encode(values, counter) if comp is not None else None
+        if protected is None:  # not compiled, or refused: cantools decides (and raises)
+            protected = self._encode_cantools(info, values, counter)
+        self.stats.sent[name] += 1
+        return can.Message(arbitration_id=info.frame_id, data=protected, is_extended_id=False)
+
+    @staticmethod
+    def _encode_cantools(info: _MsgInfo, values: Mapping[str, float], counter: int) -> bytearray:
         data = dict(values)
         data[E2E_CRC] = 0
         data[E2E_COUNTER] = counter
-        payload = info.msg.encode(data, strict=True, padding=False)
-        protected = apply_profile2_crc(payload, info.data_id)
-        self.stats.sent[name] += 1
-        return can.Message(arbitration_id=info.msg.frame_id, data=protected, is_extended_id=False)
+        try:
+            payload = info.msg.encode(data, strict=True, padding=False)
+        except (cantools.database.EncodeError, OverflowError, ValueError) as err:
+            detail = describe_bad_value(info.msg, data)
+            if detail is not None:  # same exception, a message that names signal, value and range
+                err.args = (f"message {info.msg.name}: {detail} ({err})",)
+            raise
+        return apply_profile2_crc(payload, info.data_id)
 
     def frame_id(self, name: str) -> int:
-        return self._by_name[name].msg.frame_id
+        return self._by_name[name].frame_id
 
     def last_tx_counter(self, name: str) -> int:
         """The alive counter of the frame of ``name`` sent last."""
@@ -222,11 +264,13 @@ class Link:
             result = self._classify(frame, now_ns)
         except Exception:  # noqa: BLE001 - a frame must never crash the process
             result = Received(OUT_OF_RANGE)
-        self.stats.received_total += 1
-        self.stats.classes[result.kind] += 1
+        stats = self.stats
+        stats.received_total += 1
+        stats.classes[result.kind] += 1
         if result.name is not None:
-            self.stats.per_message[result.name][result.kind] += 1
-        self.stats.lost_frames += result.lost
+            stats.per_message[result.name][result.kind] += 1
+        if result.lost:
+            stats.lost_frames += result.lost
         return result
 
     def _classify(self, frame: can.Message, now_ns: int) -> Received:
@@ -235,22 +279,32 @@ class Link:
         info = self._by_id.get(frame.arbitration_id)
         if info is None:
             return Received(UNKNOWN_ID)
-        name = info.msg.name
-        if name in self._own:
+        name = info.name
+        if info.own:
             return Received(NOT_FOR_US, name)
-        data = bytes(frame.data)
-        if len(data) != info.msg.length or frame.dlc != info.msg.length:
+        data = frame.data
+        if len(data) != info.length or frame.dlc != info.length:
             return Received(WRONG_LENGTH, name)
-        if not check_profile2_crc(data, info.data_id):
-            return Received(CRC_ERROR, name)
-        values = info.msg.decode(data, decode_choices=False, scaling=True)
-        for sig_name, lo, hi, choices in info.ranges:
-            v = values[sig_name]
-            if not lo <= v <= hi or (choices is not None and int(v) not in choices):
+        comp = info.compiled
+        if comp is not None:
+            if not comp.crc_ok(data):
+                return Received(CRC_ERROR, name)
+            values = comp.decode(data)
+            if values is None:
                 return Received(OUT_OF_RANGE, name)
+        else:
+            data = bytes(data)
+            if not check_profile2_crc(data, info.data_id):
+                return Received(CRC_ERROR, name)
+            values = info.msg.decode(data, decode_choices=False, scaling=True)
+            for sig_name, lo, hi, choices in info.ranges:
+                v = values[sig_name]
+                if not lo <= v <= hi or (choices is not None and int(v) not in choices):
+                    return Received(OUT_OF_RANGE, name)
         counter = data[1] & 0x0F
         last = info.rx_counter
-        stale = info.rx_newest_ns is None or now_ns - info.rx_newest_ns > self.resync_after_ns
+        newest = info.rx_newest_ns
+        stale = newest is None or now_ns - newest > self.resync_after_ns
         lost = 0
         kind = VALID
         if last is not None and not stale:
