@@ -320,3 +320,16 @@ def test_every_frame_gets_the_class_and_values_cantools_gives(node, which):
         assert fast.stats.as_dict() == ref.stats.as_dict()
 
     check()
+
+
+def test_a_value_in_range_but_not_in_the_value_table_is_out_of_range():
+    """odd_mode: range [0, 3], table {0, 1, 7, 20}: 2 is refused on receipt, 1 accepted (our DBC's
+    tables cover their whole ranges, so only the odd DBC can tell)."""
+    msg = ODD.get_message_by_name("ODD_Choices")
+    for mode, kind in ((2, codec.OUT_OF_RANGE), (1, codec.VALID)):
+        raw = bytearray(8)
+        raw[1] = mode << 4
+        data = apply_profile2_crc(bytes(raw), codec._data_id(msg))
+        frame = can.Message(arbitration_id=msg.frame_id, data=bytes(data), is_extended_id=False)
+        for link in (Link("RTHS", ODD), Link("RTHS", ODD, compiled=False)):
+            assert link.classify(frame, 0).kind == kind, (mode, link.fallback_reasons.get(msg.name))
