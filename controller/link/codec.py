@@ -196,7 +196,8 @@ class Link:
                 ranges.append((sig.name, lo, hi, choices))
             info = _MsgInfo(msg, data_id if data_id is not None else 0, ranges, SENDER.get(msg.name) == node,
                             msg.name, msg.frame_id, msg.length)
-            reason = unsupported_reason(msg, E2E_CRC, E2E_COUNTER) if compiled else "compiled codec switched off"
+            reason = (unsupported_reason(msg, E2E_CRC, E2E_COUNTER) if compiled
+                      else "compiled codec switched off")
             if reason is None and not 0 <= info.data_id <= 255:
                 reason = f"E2E data ID {info.data_id} is not one byte"
             if reason is None:

@@ -28,6 +28,7 @@ out of range) it returns ``None`` and the caller asks cantools, which is the def
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Callable, Iterable, Mapping
 
@@ -100,7 +101,8 @@ def describe_bad_value(msg: Any, values: Mapping[str, Any]) -> str | None:
     return None
 
 
-def unsupported_reason(msg: Any, crc_signal: str | None = None, counter_signal: str | None = None) -> str | None:
+def unsupported_reason(msg: Any, crc_signal: str | None = None,
+                       counter_signal: str | None = None) -> str | None:
     """Why :class:`CompiledMessage` cannot compile ``msg`` (``None`` if it can)."""
     if msg.is_container:
         return "container message"
@@ -165,7 +167,7 @@ class CompiledMessage:
         enc = _encoder_lines(msg, crc_signal, counter_signal, consts)
         dec = _decoder_lines(msg, {r[0]: r[1:] for r in rx_ranges}, consts)
         self.source = "\n".join(enc + [""] + dec) + "\n"
-        exec(compile(self.source, f"<codec compiled from DBC message {msg.name}>", "exec"), consts)
+        exec(_compile(self.source, f"<codec compiled from DBC message {msg.name}>"), consts)
         #: ``encode(values, counter) -> bytearray | None``: the protected payload (CRC in byte 0), or
         #: ``None`` if cantools must decide (see the module docstring)
         self.encode: Callable[[Mapping[str, Any], int], bytearray | None] = consts["encode"]
@@ -177,6 +179,13 @@ class CompiledMessage:
     def crc_ok(self, data: bytes | bytearray) -> bool:
         """``check_profile2_crc(data, data_id)`` for an 8-byte payload."""
         return self.crc(data) == data[0]
+
+
+@functools.lru_cache(maxsize=256)
+def _compile(source: str, filename: str) -> Any:
+    """Python's compiler is most of a link's start-up time (ms per message); links made from one DBC
+    share the code object (the numbers that are not literals live in each codec's own namespace)."""
+    return compile(source, filename, "exec")
 
 
 def _encoder_lines(msg: Any, crc_signal: str, counter_signal: str, consts: dict[str, Any]) -> list[str]:
@@ -193,7 +202,8 @@ def _encoder_lines(msg: Any, crc_signal: str, counter_signal: str, consts: dict[
         scale, offset = _const(consts, f"_s{i}", conv.scale), _const(consts, f"_o{i}", conv.offset)
         src = "counter" if sig.name == counter_signal else f"get({sig.name!r})"
         out += [f"        v = {src}",
-                "        if v.__class__ is not float and v.__class__ is not int and not isinstance(v, _NUMBER):",
+                "        if v.__class__ is not float and v.__class__ is not int"
+                " and not isinstance(v, _NUMBER):",
                 "            return None"]
         if isinstance(conv, IdentityConversion):
             out.append("        r = v if v.__class__ is int else round(v)")
@@ -225,7 +235,8 @@ def _encoder_lines(msg: Any, crc_signal: str, counter_signal: str, consts: dict[
     return out
 
 
-def _decoder_lines(msg: Any, bounds: Mapping[str, tuple[float, float, Any]], consts: dict[str, Any]) -> list[str]:
+def _decoder_lines(msg: Any, bounds: Mapping[str, tuple[float, float, Any]],
+                   consts: dict[str, Any]) -> list[str]:
     out = ["def decode(data):", "    w = _from_bytes(data, 'little')"]
     for i, sig in enumerate(msg.signals):
         conv = plain_conversion(sig.conversion)
