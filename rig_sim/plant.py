@@ -24,6 +24,7 @@ from rig_sim.components.specimen import BoucWenSpecimen, StiffnessStepSpecimen, 
 from rig_sim.components.transducer import displacement_chain, load_cell_chain
 from rig_sim.components.ui_converter import UIConverter
 from rig_sim.config import BenchmarkParams, RigConfig
+from rig_sim.hydraulic_rk4 import FusedIntegrator
 
 # Steps are counted as integers; a duration is converted with this tolerance so that 1e-3 s at
 # 1e-4 s gives exactly 10 steps despite binary rounding.
@@ -64,6 +65,10 @@ class HydraulicPlant:
         Rig configuration (``profile.kind`` is not checked here; see :func:`build_plant`).
     seed:
         Seed of the two noise streams (displacement and force).
+    use_components:
+        Integrate through the component methods, stage by stage (the readable reference), instead of
+        the fused loop of :mod:`rig_sim.hydraulic_rk4` (the same arithmetic, bit for bit, about twice
+        as fast).
 
     Notes
     -----
@@ -82,7 +87,7 @@ class HydraulicPlant:
     Equations of each block are in the component modules and in ``docs/rig_model.md``.
     """
 
-    def __init__(self, config: RigConfig, seed: int = 0):
+    def __init__(self, config: RigConfig, seed: int = 0, *, use_components: bool = False):
         if not isinstance(config, RigConfig):
             raise TypeError(f"expected RigConfig, got {type(config).__name__}")
         config.validate()
@@ -99,6 +104,8 @@ class HydraulicPlant:
         self._time_varying = isinstance(self._spec, StiffnessStepSpecimen)
         self._hysteretic = isinstance(self._spec, BoucWenSpecimen)
         self._return_pa = config.cylinder.return_pressure_pa
+        self._fused = FusedIntegrator(self._ui, self._valve, self._cyl, self._spec, self._xdcr, self._lc, dt)
+        self.use_components = bool(use_components)
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
@@ -155,11 +162,18 @@ class HydraulicPlant:
         if self._carry_s < 0.0:
             self._carry_s = 0.0
         if n:
-            self._integrate(valve_v, n)
+            if self.use_components:
+                self._integrate_components(valve_v, n)
+            else:
+                state = [self._x, self._v, self._pa, self._pb, self._z, self._f_lc, self._steps]
+                self._fused.integrate(state, self._ui.demand_a(valve_v), self._supply_eff_pa,
+                                      self._return_pa, n)
+                self._x, self._v, self._pa, self._pb, self._z, self._f_lc, self._steps = state
         self._disp_meas = self._xdcr.measure()
         self._force_meas = self._lc.measure()
 
-    def _integrate(self, valve_v: float, n: int) -> None:
+    def _integrate_components(self, valve_v: float, n: int) -> None:
+        """The reference: each RK4 stage through the component methods."""
         dt = self.dt_s
         h2 = 0.5 * dt
         h6 = dt / 6.0
