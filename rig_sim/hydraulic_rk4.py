@@ -23,6 +23,9 @@ The only algebra that differs from a literal transcription is exact (it changes 
   land's product is never ``-0.0`` (a difference of equal values is ``+0.0``), so ``y - (±0) == y``,
   and ``0.0 - y`` reproduces the reference's ``(+0) - y`` where ``y`` is zero. A centred spool
   (``x_v == 0``, at rest) takes the general form;
+* without external leakage (``C_el = 0``, the default) the terms ``C_el·p`` of the chamber
+  equations are signed zeros and are skipped: they can only flip the sign of a zero pressure rate,
+  which a pressure that is never ``-0.0`` absorbs (``p + (±0) == p``);
 * a specimen without internal state (linear, none, stiffness step) has ``ż = 0``, so ``z`` stays
   exactly ``0.0`` and is not integrated.
 
@@ -185,7 +188,7 @@ _TAIL = """\
 
 
 def generate_source(*, hysteretic: bool, time_varying: bool, sharp_valve: bool, filter_order_x: int,
-                    filter_order_f: int) -> str:
+                    filter_order_f: int, external_leakage: bool = True) -> str:
     """Source of ``integrate(state, demand_a, supply_pa, return_pa, n)`` for one configuration."""
     step: list[str] = []
     if time_varying:
@@ -203,7 +206,8 @@ def generate_source(*, hysteretic: bool, time_varying: bool, sharp_valve: bool, 
         else:
             step.append(_FLOWS.format(**s))
         step.append((_FORCE_BOUC_WEN if hysteretic else _FORCE_LINEAR).format(**s))
-        step.append(_RATES.format(**s))
+        rates = _RATES if external_leakage else _RATES.replace(" - cel * {pa}", "").replace(" - cel * {pb}", "")
+        step.append(rates.format(**s))
         if k < 4:
             nxt = dict(n=k + 1, k=k, h="dt" if k == 3 else "h2")
             step.append(_NEXT.format(**nxt))
@@ -260,6 +264,7 @@ class FusedIntegrator:
         self.source = generate_source(
             hysteretic=hysteretic, time_varying=isinstance(spec, StiffnessStepSpecimen),
             sharp_valve=valve._overlap == 0.0 and valve._leak == 0.0,
+            external_leakage=cyl._cel != 0.0,
             filter_order_x=xdcr._order, filter_order_f=lc._order)
         (p11, p12), (p21, p22) = valve._phi
         g1, g2 = valve._gamma
