@@ -19,6 +19,7 @@ The hot path only copies numbers into a preallocated chunk; a full chunk is writ
 from __future__ import annotations
 
 import json
+import struct
 import time
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -39,10 +40,29 @@ BASE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("compute_us", "<f4"),
 )
 FRAME_DTYPE = np.dtype([("t_s", "<f8"), ("id", "<u4"), ("dlc", "u1"), ("rx", "u1"), ("data", "u1", (8,))])
+_FRAME_STRUCT = struct.Struct("<dIBB8s")
 
 
 def telemetry_dtype(extra: Iterable[str]) -> np.dtype:
     return np.dtype(list(BASE_COLUMNS) + [(name, "<f8") for name in extra])
+
+
+# struct codes of the numpy field types used in records (little-endian, no padding: numpy's packed
+# structured layout); a dtype with another field type is filled through numpy only.
+_STRUCT_CODES = {"<i8": "q", "<f8": "d", "|i1": "b", "<f4": "f", "<u4": "I", "|u1": "B"}
+
+
+def record_struct(dtype: np.dtype) -> struct.Struct | None:
+    """The :class:`struct.Struct` that packs one record of ``dtype`` from a flat tuple, or ``None``
+    where a field has no struct code (a sub-array, another type)."""
+    codes = []
+    for name in dtype.names:
+        field_type = dtype.fields[name][0]
+        if field_type.subdtype is not None or field_type.str not in _STRUCT_CODES:
+            return None
+        codes.append(_STRUCT_CODES[field_type.str])
+    packer = struct.Struct("<" + "".join(codes))
+    return packer if packer.size == dtype.itemsize else None
 
 
 class ChunkWriter:
@@ -54,6 +74,8 @@ class ChunkWriter:
         self.n = 0
         self.total = 0
         self._fh = open(path, "ab", buffering=0)
+        self._packer = record_struct(dtype)
+        self._raw = memoryview(self.buf).cast("B")
 
     def row(self) -> np.void:
         """The next record to fill in place (flushes first if the chunk is full)."""
@@ -64,11 +86,21 @@ class ChunkWriter:
         return r
 
     def append(self, values: tuple) -> None:
-        """Append one record given as a tuple in column order (one numpy assignment: ~1.5 us,
-        where filling 30 fields one by one costs ~10 us)."""
+        """Append one record given as a flat tuple in column order.
+
+        Packed with :mod:`struct` into the chunk's bytes (the same bytes as numpy's assignment, about
+        half its cost); a value struct refuses (a float32 beyond its range, an int8 beyond ±127) goes
+        through numpy's assignment, which decides as before."""
         if self.n == len(self.buf):
             self.flush()
-        self.buf[self.n] = values
+        packer = self._packer
+        if packer is None:
+            self.buf[self.n] = values
+        else:
+            try:
+                packer.pack_into(self._raw, self.n * packer.size, *values)
+            except (struct.error, OverflowError, TypeError):
+                self.buf[self.n] = values
         self.n += 1
 
     def flush(self) -> None:
@@ -116,8 +148,13 @@ class RunFolder:
 
     def frame(self, t_s: float, msg, rx: bool) -> None:
         data = bytes(msg.data[:8])
-        n = len(data)
-        self.frames.append((t_s, msg.arbitration_id, n, rx, tuple(data + bytes(8 - n))))
+        frames = self.frames
+        if frames.n == len(frames.buf):
+            frames.flush()
+        # FRAME_DTYPE's bytes: t_s, id, dlc, rx, 8 data bytes (zero-padded by the "8s" code)
+        _FRAME_STRUCT.pack_into(frames._raw, frames.n * _FRAME_STRUCT.size, t_s, msg.arbitration_id,
+                                len(data), 1 if rx else 0, data)
+        frames.n += 1
 
     def flush(self) -> None:
         self.telemetry.flush()

@@ -48,6 +48,15 @@ class _Pipe(can.BusABC):
             return self._inbox.popleft(), False
         return None, False
 
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next frame from the controller, or ``None`` at once (the node polls with timeout 0)."""
+        inbox = self._inbox
+        while inbox:
+            msg = inbox.popleft()
+            if self._matches_filters(msg):
+                return msg
+        return None
+
 
 class RigSimBus(can.BusABC):
     """The controller's side of an in-process simulated rig."""

@@ -58,6 +58,7 @@ BAD_COMMAND_CLASSES = frozenset((codec.CRC_ERROR, codec.WRONG_LENGTH, codec.OUT_
                                  codec.COUNTER_REPEAT))
 _STATUS_BITS = tuple(sorted(set(FAULTS.values())))
 _NS = 1_000_000_000
+_FRAME_BITS = tuple(frame_bits(n) for n in range(65))  # by data length (classical and FD lengths)
 
 
 @dataclass(frozen=True)
@@ -171,6 +172,7 @@ class RigNode:
         self.faults = faults or FaultPlan()
         self._now_ns = clock_ns
         self._lockstep = settings.clock == "lockstep"
+        self._wire = bool(settings.wire_bitrate) and not self._lockstep  # emulated wire time (real time)
         self._period_ns = int(round(settings.period_s * _NS))
         self._status_period_ns = int(round(settings.status_period_s * _NS))
         self._hyd_period_ns = settings.hydraulics_every * self._period_ns
@@ -521,13 +523,18 @@ class RigNode:
         arb = msg.arbitration_id
         due_ns = max(due_ns, self._fifo_due.get(arb, due_ns))
         self._fifo_due[arb] = due_ns
+        if not self._outbox and not self._wire and due_ns <= self._sched_ns():
+            self._send(msg)  # nothing held back and no wire: what the queue would do at once
+            return
         heapq.heappush(self._outbox, (due_ns, next(self._seq), msg))
         self._flush()
 
     def _flush(self) -> None:
         """Send every frame that is due; with wire emulation, each when the wire has carried it."""
+        if not self._outbox and not self._on_wire:
+            return
         now = self._sched_ns()
-        wire = self.s.wire_bitrate and not self._lockstep
+        wire = self._wire
         while self._outbox and self._outbox[0][0] <= now:
             due, _, msg = heapq.heappop(self._outbox)
             if wire:  # it starts when the (emulated) wire is free and is received one frame time later
@@ -548,7 +555,7 @@ class RigNode:
 
     def _count_bits(self, dlc: int) -> None:
         """Wire bits, total and per whole second of the timer time base (for the peak load)."""
-        bits = frame_bits(dlc)
+        bits = _FRAME_BITS[dlc] if 0 <= dlc <= 64 else frame_bits(dlc)
         self._bits_total += bits
         t_ns = self._rig_ns if self._lockstep else self._now_ns() - self._wall0_ns
         index = t_ns // _NS

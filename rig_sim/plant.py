@@ -132,6 +132,7 @@ class HydraulicPlant:
         self._spec.begin_step(0.0)
         self._disp_meas = self._xdcr.measure()
         self._force_meas = self._lc.measure()
+        self._sample: PlantSample | None = None
 
     def set_supply_pressure_pa(self, pressure_pa: float) -> None:
         """Change the supply pressure (a supply-loss fault); values below return act as return."""
@@ -139,6 +140,7 @@ class HydraulicPlant:
             raise ValueError(f"expected a finite supply pressure >= 0 Pa, got {pressure_pa!r}")
         self._supply_pa = float(pressure_pa)
         self._supply_eff_pa = max(float(pressure_pa), self._return_pa)
+        self._sample = None
 
     @property
     def time_s(self) -> float:
@@ -171,6 +173,7 @@ class HydraulicPlant:
                 self._x, self._v, self._pa, self._pb, self._z, self._f_lc, self._steps = state
         self._disp_meas = self._xdcr.measure()
         self._force_meas = self._lc.measure()
+        self._sample = None
 
     def _integrate_components(self, valve_v: float, n: int) -> None:
         """The reference: each RK4 stage through the component methods."""
@@ -244,9 +247,12 @@ class HydraulicPlant:
 
     def sample(self) -> PlantSample:
         """The state at the end of the last :meth:`advance` (pure: no noise is drawn here)."""
-        return PlantSample(self._disp_meas, self._force_meas, self._x, self._v, self._pa, self._pb,
-                           self._supply_pa, self._valve.spool_norm, self._ui.current_a,
-                           self._steps * self.dt_s)
+        smp = self._sample
+        if smp is None:  # built once per advance (the node reads it for limits and for feedback)
+            smp = self._sample = PlantSample(self._disp_meas, self._force_meas, self._x, self._v, self._pa,
+                                             self._pb, self._supply_pa, self._valve.spool_norm,
+                                             self._ui.current_a, self._steps * self.dt_s)
+        return smp
 
     @property
     def specimen_state(self) -> float:
