@@ -97,6 +97,7 @@ class HybridSubstructure:
         self.integrator = make_integrator(integrator, num, self.dt_int_s, design_model=design)
         self.motion = resample(motion, self.dt_int_s)
         self.ground_acc_m_per_s2 = self.motion.acc_m_per_s2
+        self._ground_acc = self.ground_acc_m_per_s2.tolist()  # Python floats for the per-step product
         self.n_steps = self.ground_acc_m_per_s2.size - 1
         if self.n_steps < 1:
             raise ConfigError("the ground motion is shorter than one integration step", key="motion")
@@ -139,13 +140,16 @@ class HybridSubstructure:
         self._complete(0, 0.0)
 
     def _complete(self, k: int, measured_force_n: float) -> None:
-        np.multiply(self._load_shape, self.ground_acc_m_per_s2[k], out=self._force)
-        self._force[self.dof] -= measured_force_n
-        self.integrator.complete_step(self._force)
-        self.disp_m[k] = self.integrator.disp_m
+        force = self._force
+        np.multiply(self._load_shape, self._ground_acc[k], out=force)
+        d = self.dof
+        force[d] = force.item(d) - measured_force_n
+        integ = self.integrator
+        integ.complete_step(force)
+        self.disp_m[k] = integ.disp_m
         self.specimen_force_n[k] = measured_force_n
-        self._x0 = float(self.integrator.disp_m[self.dof])
-        self._dx = float(self.integrator.disp_next_m[self.dof]) - self._x0
+        self._x0 = integ.disp_m.item(d)
+        self._dx = integ.disp_next_m.item(d) - self._x0
 
     # ------------------------------------------------------------------ per control sub-step
     @property

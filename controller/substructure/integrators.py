@@ -138,14 +138,13 @@ class ChenRicles(_Explicit):
             v *= -1.0
             v += self.vel_m_per_s
             v += (0.5 * self.dt_s) * self.acc_m_per_s2
-        # x_{i+1} = x_i + Δt v_i + Δt² α a_i ;  v_{i+1} = v_i + Δt α a_i
+        # x_{i+1} = x_i + Δt v_i + Δt² α a_i ;  v_{i+1} = v_i + Δt α a_i  (into the preallocated arrays)
         np.dot(self._h2_alpha, self.acc_m_per_s2, out=t)
-        t += self.disp_m
-        self.disp_next_m[:] = t
-        self.disp_next_m += self.dt_s * v
+        np.add(t, self.disp_m, out=self.disp_next_m)
+        np.multiply(v, self.dt_s, out=t)
+        self.disp_next_m += t
         np.dot(self._h_alpha, self.acc_m_per_s2, out=self._tmp2)
-        self._vel_next[:] = v
-        self._vel_next += self._tmp2
+        np.add(v, self._tmp2, out=self._vel_next)
         self.step_index += 1
 
 
