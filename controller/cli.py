@@ -88,13 +88,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides["output.report"] = False
     cfg = load_test(args.test, overrides)
     spec = cliutil.bus_spec_from_args(args)
+    _no_rt_hub(args)
+    machine = None
+    if args.probe and cfg.test.clock == "realtime":
+        check = _probe_or_stop(cfg, Path(args.test).resolve().parent, args)
+        if check is None:
+            return 1
+        machine = check.as_dict()
     stop = cliutil.install_stop_handlers()
     progress, close = _progress_bar(cfg, args)
     try:
         run_dir, metrics = run_test(cfg, bus_spec=spec, out_dir=Path(args.out) if args.out else None,
                                     base_dir=Path(args.test).resolve().parent, dbc=args.dbc, stop=stop,
                                     progress=progress, reset_rig=args.reset_rig,
-                                    realtime_privileges=not args.no_rt)
+                                    realtime_privileges=not args.no_rt, cpu=args.cpu, machine=machine)
     finally:
         close()
     if args.json:
@@ -102,6 +109,32 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         _print_summary(run_dir, metrics)
     return cliutil.EXIT_OK if metrics.get("final_state") == "DONE" else 1
+
+
+def _no_rt_hub(args: argparse.Namespace) -> None:
+    """With --no-rt, a loopback hub this program starts runs at normal priority too."""
+    import os
+
+    if getattr(args, "no_rt", False):
+        os.environ["RTHS_HUB_RT"] = "0"
+
+
+def _probe_or_stop(cfg, base_dir, args):
+    """``rths run --probe``: the machine check of this test; None (after saying why) on CANNOT HOLD
+    without --force."""
+    from controller.machine import CANNOT
+    from controller.machine_probe import machine_check
+
+    check = machine_check(cfg, base_dir, duration_s=args.probe_duration, realtime=not args.no_rt, cpu=args.cpu,
+                          dbc=args.dbc)
+    if not args.quiet:
+        for line in check.lines():
+            _say(line)
+    if check.verdict.level == CANNOT and not args.force:
+        _say(f"error: this machine {check.verdict.headline}: {'; '.join(check.verdict.reasons)}. "
+             f"Nothing was started (--force runs anyway)")
+        return None
+    return check
 
 
 def _progress_bar(cfg, args):
@@ -212,11 +245,48 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_machine(args: argparse.Namespace):
+    """``rths check``: kernel facts, speed calibration and the probe of the test's per-cycle work."""
+    from pathlib import Path
+
+    from controller.errors import ConfigError
+    from controller.machine_probe import machine_check
+    from controller.testdef import load_test
+
+    if not 0 < args.probe_duration <= 600:
+        raise ConfigError(f"expected 0 < --probe-duration <= 600 s, got {args.probe_duration:g}",
+                          source="command line", key="--probe-duration")
+    cfg, base = None, None
+    if not args.no_probe:
+        if args.test:
+            path = Path(args.test)
+        else:
+            from controller.demo import DEMO_CASES, scenario_path
+
+            path = scenario_path(DEMO_CASES[-1].scenario)  # the demo's OSI case: the vRTHS partition
+        cfg, base = load_test(path, {"test.rate_hz": args.rate}), path.resolve().parent
+    if not args.json and not args.no_probe:
+        _say(f"probing the per-cycle work of '{cfg.test.name}' at {args.rate:g} Hz for "
+             f"{args.probe_duration:g} s (nothing moves)")
+    return machine_check(cfg, base, probe=not args.no_probe, duration_s=args.probe_duration,
+                         realtime=not args.no_rt, cpu=args.cpu, calibrate=not args.no_calibration, dbc=args.dbc)
+
+
 def cmd_check(args: argparse.Namespace) -> int:
-    """Capability check of the interface, and (unless --no-rig) a dry run against the rig."""
+    """Machine check, capability check of the interface, and (unless --no-rig) a dry run against the rig."""
     from controller.buscheck import check_bus
     from controller.link import bus as busmod
+    from controller.machine import CANNOT
 
+    _no_rt_hub(args)
+    machine = _check_machine(args)
+    machine_ok = machine.verdict is None or machine.verdict.level != CANNOT
+    if not args.json:
+        print("\n".join(machine.lines()))
+    if args.no_bus:
+        if args.json:
+            cliutil.print_json({"machine": machine.as_dict(), "ok": machine_ok})
+        return 0 if machine_ok else 1
     spec = cliutil.bus_spec_from_args(args)
     bus = busmod.open_bus(spec)
     try:
@@ -226,9 +296,9 @@ def cmd_check(args: argparse.Namespace) -> int:
             result["dry_run"] = _dry_run(bus, args)
     finally:
         bus.shutdown()
-    ok = chk.ok and result.get("dry_run", {"ok": True})["ok"]
+    ok = chk.ok and result.get("dry_run", {"ok": True})["ok"] and machine_ok
     if args.json:
-        cliutil.print_json({**result, "ok": ok})
+        cliutil.print_json({"machine": machine.as_dict(), **result, "ok": ok})
     else:
         print(f"bus: {result['bus']}")
         print(f"  state {chk.state or 'not reported'}, bitrate {chk.bitrate or 'not reported'}")
@@ -248,6 +318,8 @@ def cmd_check(args: argparse.Namespace) -> int:
                       + (f" (fault {d['rig_first_fault']})" if d["rig_first_fault"] else "")
                       + f"; {d['feedback_valid']} valid feedback for {d['commands_sent']} null commands; "
                       f"position {d['measured_disp_m'] * 1e3:.3f} mm, force {d['measured_force_n']:.1f} N")
+        if not machine_ok:
+            print(f"NOT OK: this machine {machine.verdict.headline}")
         print("OK: the chain works; nothing was armed" if ok else "NOT OK")
     return 0 if ok else 1
 
@@ -368,11 +440,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
             bus_args += [flag, str(value)]
     for opt in args.bus_option or []:
         bus_args += ["--bus-option", opt]
+    from controller.demo import MachineCannotHold
+
     stop = cliutil.install_stop_handlers()
     say = (lambda s: None) if args.quiet else _say
-    result = run_demo(Path(args.out) if args.out else None, spec=spec, bus_args=bus_args,
-                      realtime_privileges=not args.no_rt, say=say, progress_factory=_run_progress(args),
-                      stop=stop)
+    try:
+        result = run_demo(Path(args.out) if args.out else None, spec=spec, bus_args=bus_args,
+                          realtime_privileges=not args.no_rt, say=say, progress_factory=_run_progress(args),
+                          stop=stop, cpu=args.cpu, rig_cpu=args.rig_cpu, probe=not args.no_probe,
+                          probe_duration_s=args.probe_duration, force=args.force)
+    except MachineCannotHold as err:
+        if args.json:
+            cliutil.print_json({"started": False, "machine": err.check.as_dict()})
+        _say(f"error: {err}")
+        return 1
     if args.json:
         cliutil.print_json(result.as_dict())
     else:
@@ -504,6 +585,23 @@ def add_test_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dbc", metavar="FILE.dbc", help="protocol DBC (default: the shipped rths.dbc)")
 
 
+def add_machine_options(p: argparse.ArgumentParser, *, probe_default: bool, force: bool = True) -> None:
+    """The machine check of check, demo and run (docs/machine.md)."""
+    g = p.add_argument_group("machine check", "Kernel facts (preemption, RT throttling, steal time) and "
+                             "a probe of the loop's real per-cycle work at the test's rate, nothing moving; "
+                             "verdict OK / MARGINAL / CANNOT HOLD")
+    if probe_default:
+        g.add_argument("--no-probe", action="store_true", help="kernel facts only, no probe")
+    else:
+        g.add_argument("--probe", action="store_true",
+                       help="probe the loop's per-cycle work first (2 s) and stop on CANNOT HOLD")
+    g.add_argument("--probe-duration", type=float, default=2.0, metavar="S", help="probe length (default 2)")
+    if force:
+        g.add_argument("--force", action="store_true", help="run even if the verdict is CANNOT HOLD")
+    g.add_argument("--cpu", type=int, metavar="N",
+                   help="pin the real-time controller (and the probe) to this CPU (default: the last allowed)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -534,6 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("test", metavar="TEST.toml", help="test definition")
     add_test_options(p)
     p.add_argument("--no-report", action="store_true", help="skip plots and report.html")
+    add_machine_options(p, probe_default=False)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -560,6 +659,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="controller rate (default 1000)")
     p.add_argument("--duration", type=float, default=2.0, metavar="S", help="dry-run length (default 2)")
     p.add_argument("--no-rig", action="store_true", help="check the interface only")
+    p.add_argument("--no-bus", action="store_true", help="check the machine only (no bus opened)")
+    p.add_argument("--test", metavar="TEST.toml",
+                   help="probe this test's per-cycle work (default: the demo's OSI case, vRTHS partition)")
+    p.add_argument("--no-calibration", action="store_true",
+                   help="skip the machine-speed calibration (pure-Python and numpy micro-benchmarks, ~3 s)")
+    p.add_argument("--no-rt", action="store_true", help="probe without SCHED_FIFO / pinning / mlockall")
+    add_machine_options(p, probe_default=True, force=False)
     p.add_argument("--json", action="store_true")
     p.add_argument("--dbc", metavar="FILE.dbc")
     p.set_defaults(func=cmd_check)
@@ -579,7 +685,11 @@ def build_parser() -> argparse.ArgumentParser:
     cliutil.add_bus_arguments(p)
     cliutil.add_common_arguments(p)
     p.add_argument("--out", "-o", metavar="DIR", help="output folder (default ./demo-<timestamp>)")
-    p.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO / pinning / mlockall")
+    p.add_argument("--no-rt", action="store_true",
+                   help="no SCHED_FIFO / pinning / mlockall for the controller, the rig and a hub it starts")
+    add_machine_options(p, probe_default=True)
+    p.add_argument("--rig-cpu", type=int, metavar="N",
+                   help="pin the rig (and a hub it starts) to this CPU (default: another one than --cpu)")
     p.add_argument("--json", action="store_true", help="machine-readable summary on stdout")
     p.set_defaults(func=cmd_demo)
 

@@ -303,8 +303,8 @@ class _Runner:
         if channel != "default":
             args += ["--config", channel]
         args += ["--clock", "realtime", "--seed", str(int(seed)), "--rate", f"{rate_hz:g}"]
-        if self.realtime_privileges:
-            args.append("--rt")
+        if not self.realtime_privileges:
+            args.append("--no-rt")  # rig-sim run asks for real-time privileges by default
         return args
 
     def run(self, cfg, run_dir: Path, seed: int, base_dir: Path, progress=None) -> dict[str, Any]:

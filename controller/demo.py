@@ -45,6 +45,16 @@ class DemoError(RthsError, RuntimeError):
     """The demo could not run (the rig simulator did not start, ...)."""
 
 
+class MachineCannotHold(DemoError):
+    """The machine check's verdict was CANNOT HOLD and the demo was not forced; nothing was started."""
+
+    def __init__(self, check):
+        self.check = check
+        v = check.verdict
+        super().__init__(f"this machine {v.headline}: {'; '.join(v.reasons)}. Nothing was started "
+                         f"(rths demo --force runs anyway)")
+
+
 @dataclass(frozen=True)
 class DemoCase:
     label: str
@@ -82,23 +92,27 @@ class DemoResult:
     rig: str = ""
     rig_pids: list[int] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    machine: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {"out_dir": str(self.out_dir), "report": str(self.report) if self.report else None,
                 "wall_time_s": self.wall_time_s, "rig": self.rig, "rig_pids": self.rig_pids,
                 "cases": self.cases,
-                "problems": self.problems}
+                "problems": self.problems, "machine": self.machine}
 
 
 # ------------------------------------------------------------------------------------- the rig
 
-def _start_rig(bus_args: Sequence[str], log_path: Path, say: Callable[[str], None]) -> subprocess.Popen:
-    """``rig-sim run`` (real time) with ``bus_args``; returns once it printed its ready line."""
+def _start_rig(bus_args: Sequence[str], log_path: Path, say: Callable[[str], None],
+               env: dict[str, str] | None = None) -> subprocess.Popen:
+    """``rig-sim run`` (real time) with ``bus_args``; returns once it printed its ready line.
+
+    ``env``: extra environment variables (e.g. ``RTHS_HUB_RT=0`` for a hub the rig starts)."""
     cmd = [sys.executable, "-m", "rig_sim", "run", *bus_args]
     say(f"starting the rig simulator: {' '.join(cmd[1:])} (log: {log_path})")
     log = open(log_path, "w")  # noqa: SIM115 - closed by the caller through proc.log_file
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, env={**os.environ, **(env or {})})
     proc.log_file = log  # type: ignore[attr-defined]
     deadline = time.monotonic() + RIG_READY_TIMEOUT_S
     while time.monotonic() < deadline:
@@ -163,7 +177,9 @@ def _machine_abort(summary: dict[str, Any]) -> bool:
 
 def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realtime_privileges: bool = True,
              say: Callable[[str], None] = lambda s: None, progress_factory=None, stop=None,
-             cases: Sequence[DemoCase] = DEMO_CASES, overrides: dict[str, Any] | None = None) -> DemoResult:
+             cases: Sequence[DemoCase] = DEMO_CASES, overrides: dict[str, Any] | None = None,
+             cpu: int | None = None, rig_cpu: int | None = None, probe: bool = True,
+             probe_duration_s: float = 2.0, force: bool = False) -> DemoResult:
     """Run the demo; returns what it did (the CLI prints it).
 
     Parameters
@@ -174,8 +190,15 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
         The resolved bus (:class:`controller.link.bus.BusSpec`). For ``rigsim`` the rig runs
         in-process (lockstep); otherwise ``rig-sim run`` is started with ``bus_args``.
     realtime_privileges:
-        Ask for SCHED_FIFO etc. in the controller and (``rig-sim run --rt``) in the rig; the hub
-        stays at normal priority (three FIFO processes on two cores hit the kernel's RT throttling).
+        Ask for SCHED_FIFO etc. in the controller, the rig and a hub the rig starts (all their
+        defaults); False passes ``--no-rt`` to the rig and ``RTHS_HUB_RT=0`` to a hub.
+    cpu, rig_cpu:
+        CPUs of the controller and the rig (defaults: the last and the first allowed CPU; with only
+        ``cpu`` given the rig takes another one). Placement: docs/machine.md.
+    probe, probe_duration_s, force:
+        Real time: before the rig starts, probe the OSI case's per-cycle work (``say`` prints the
+        facts, the probe and the verdict; they go into every run.json). On CANNOT HOLD raise
+        :class:`MachineCannotHold` unless ``force``. In-process lockstep: the facts only.
     say:
         Progress lines (the CLI writes them to stderr).
     progress_factory:
@@ -204,8 +227,14 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
         build_hybrid_source(cfg, path.parent)
         configs.append((case, cfg, path))
     result = DemoResult(out_dir=out, report=None, rig="in-process rigsim (lockstep)" if inproc else "")
+    cpu, rig_cpu = _placement(cpu, rig_cpu, say) if not inproc else (cpu, rig_cpu)
+    result.machine = _check_machine(configs, inproc=inproc, probe=probe, duration_s=probe_duration_s,
+                                    realtime=realtime_privileges, cpu=cpu, force=force, say=say)
     run_dirs: list[Path] = []
-    rig_args = [*bus_args, "--watchdog", str(DEMO_RIG_WATCHDOG_S), *(("--rt",) if realtime_privileges else ())]
+    rig_args = [*bus_args, "--watchdog", str(DEMO_RIG_WATCHDOG_S)]
+    rig_args += ["--cpu", str(rig_cpu)] if realtime_privileges and rig_cpu is not None else []
+    rig_args += [] if realtime_privileges else ["--no-rt"]
+    rig_env = {} if realtime_privileges else {"RTHS_HUB_RT": "0"}
     for i, (case, cfg, path) in enumerate(configs, 1):
         if stop is not None and stop.is_set():
             result.problems.append("interrupted before all cases ran")
@@ -219,7 +248,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
             rig = None
             try:
                 if not inproc:  # a fresh rig per case: no state (or latched FAULT) carries over
-                    rig = _start_rig(rig_args, out / f"rig-sim-{i}-{attempt}.log", say)
+                    rig = _start_rig(rig_args, out / f"rig-sim-{i}-{attempt}.log", say, env=rig_env)
                     result.rig = f"rig-sim run (real time, one process per case) on {spec.describe()}"
                     result.rig_pids.append(rig.pid)
                 progress, close = progress_factory(case.label) if progress_factory else (None, lambda: None)
@@ -227,7 +256,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
                     run_dir, metrics = run_test(cfg, bus_spec=spec, out_dir=None, base_dir=path.parent,
                                                 stop=stop, progress=progress, reset_rig=True,
                                                 realtime_privileges=realtime_privileges and not inproc,
-                                                run_dir=run_dir)
+                                                run_dir=run_dir, cpu=cpu, machine=result.machine)
                 finally:
                     close()
             finally:
@@ -257,6 +286,47 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
         result.report = build_comparison_report(run_dirs, [c["label"] for c in result.cases], out / "report.html")
     result.wall_time_s = time.monotonic() - t0
     return result
+
+
+def _placement(cpu: int | None, rig_cpu: int | None, say: Callable[[str], None]) -> tuple[int | None, int | None]:
+    """Controller and rig CPUs: never the same one when two are allowed (docs/machine.md)."""
+    from controller.timing import allowed_cpus, default_cpu
+
+    cpus = allowed_cpus()
+    for name, value in (("cpu", cpu), ("rig_cpu", rig_cpu)):
+        if value is not None and cpus and value not in cpus:
+            raise DemoError(f"expected {name} in the allowed CPUs {cpus}, got {value}")
+    cpu = default_cpu("controller") if cpu is None else cpu
+    if rig_cpu is None:
+        others = [c for c in cpus if c != cpu]
+        rig_cpu = others[0] if others else cpu
+    if cpu is not None and cpu == rig_cpu:
+        say(f"note: the controller and the rig share CPU {cpu}: the controller's spin delays the rig's "
+            f"answers" + ("" if len(cpus) < 2 else " (give them different CPUs)"))
+    return cpu, rig_cpu
+
+
+def _check_machine(configs, *, inproc: bool, probe: bool, duration_s: float, realtime: bool, cpu: int | None,
+                   force: bool, say: Callable[[str], None]) -> dict[str, Any]:
+    """The machine check before anything starts: facts, and in real time the probe of the case with
+    the most work (the first compensated one) and its verdict."""
+    from controller.machine import CANNOT
+    from controller.machine_probe import machine_check
+
+    if inproc or not probe:
+        check = machine_check(probe=False)
+    else:
+        case, cfg, path = next(((c, g, p) for c, g, p in configs if g.compensation.name != "none"), configs[-1])
+        say(f"probing this machine for {duration_s:g} s with the per-cycle work of '{case.label}' "
+            f"(nothing moves)")
+        check = machine_check(cfg, path.parent, duration_s=duration_s, realtime=realtime, cpu=cpu)
+    for line in check.lines():
+        say(line)
+    if check.verdict is not None and check.verdict.level == CANNOT:
+        if not force:
+            raise MachineCannotHold(check)
+        say(f"--force: running although this machine {check.verdict.headline}")
+    return check.as_dict()
 
 
 def _fmt(v: Any, spec: str = ".2f") -> str:

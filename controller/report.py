@@ -558,6 +558,48 @@ def _setup_line(run: RunData) -> str:
     return " · ".join(html.escape(b) for b in bits)
 
 
+def _machine_rows(info: dict) -> list[list[Any]]:
+    """The machine check and real-time setup recorded in run.json (controller.machine_probe)."""
+    machine = info.get("machine") or {}
+    facts = machine.get("facts") or {}
+    probe = machine.get("probe") or {}
+    verdict = machine.get("verdict") or {}
+    rows: list[list[Any]] = []
+    if verdict:
+        rows.append(["verdict", verdict.get("headline")
+                     + ("" if not verdict.get("reasons") else ": " + "; ".join(verdict["reasons"]))])
+    if probe:
+        lat, cu = probe.get("lateness_us") or {}, probe.get("compute_us") or {}
+
+        def us(d: dict, *keys: str) -> str:
+            return "/".join(f"{d[k]:.0f}" if isinstance(d.get(k), (int, float)) else "?" for k in keys)
+
+        rows.append(["probe", f"{probe.get('cycles')} cycles at {_fmt(probe.get('rate_hz'))} Hz, nothing moving: "
+                              f"lateness p50/p99/max {us(lat, 'p50', 'p99', 'max')} µs, compute p50/p99 "
+                              f"{us(cu, 'p50', 'p99')} µs, {probe.get('late_over_half_period')} cycles > 0.5 "
+                              f"period late, {probe.get('missed_deadlines')} missed deadlines, steal "
+                              f"{_fmt(probe.get('steal_pct'))} %"])
+    if facts:
+        rows.append(["kernel", f"{facts.get('kernel')}: preemption {facts.get('preemption')}"])
+        rt = facts.get("rt_runtime_us")
+        rows.append(["RT throttling", "off" if rt == -1 else f"{rt} µs per {facts.get('rt_period_us')} µs"])
+        load = facts.get("load_avg")
+        rows.append(["CPUs", f"{facts.get('cpu_count')} (allowed {_fmt(facts.get('affinity'))}), "
+                             f"load average {_fmt(load)}, clocksource {facts.get('clocksource')}"
+                             + (", virtual machine" if facts.get("hypervisor") else "")])
+    for key, label in (("realtime", "controller real time"), ("relay", "hub real time")):
+        rt_info = info.get(key) or {}
+        rt_info = rt_info.get("realtime", rt_info) if key == "relay" else rt_info
+        if rt_info.get("summary"):
+            rows.append([label, rt_info["summary"]])
+    return rows
+
+
+def _machine_html(info: dict) -> str:
+    rows = _machine_rows(info)
+    return _table(["machine", ""], rows, numeric_from=99) if rows else ""
+
+
 def build_report(run_dir: Path) -> Path:
     """Write ``plots/*.png`` and a self-contained ``report.html`` into a run folder; return the HTML path.
 
@@ -572,6 +614,7 @@ def build_report(run_dir: Path) -> Path:
     body = [f"<h1>{html.escape(run.name)}</h1>",
             f'<p class="meta">{html.escape(_start_time(run))} · folder {html.escape(str(run.path))}</p>',
             f'<p class="meta">{_setup_line(run)}</p>',
+            _machine_html(run.run_info),
             f"<p>Final state: {_badge(run.final_state)}"
             + (f" — abort reason: <b>{html.escape(_fmt(m['abort_reason']))}</b>" if m.get("abort_reason")
                else "") + "</p>"]
@@ -703,6 +746,9 @@ def build_comparison_report(run_dirs: Sequence[Path], labels: Sequence[str], out
             _table(["run", "folder", "start", "final state"],
                    [[lab, str(r.path), _start_time(r), r.final_state] for r, lab in zip(runs, labels)],
                    numeric_from=99)]
+    first = next((r for r in runs if r.run_info.get("machine")), None)
+    if first is not None:  # a demo checks the machine once, before its runs
+        body.append(_machine_html(first.run_info))
     for r, lab in zip(runs, labels):
         if not r.finished:
             body.append(f'<div class="warn"><b>{html.escape(lab)}: run did not finish</b> (metrics.json '

@@ -5,7 +5,6 @@ import json
 import logging
 import platform
 import time
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
@@ -19,7 +18,7 @@ from controller.loop import ArrayTarget, ControlLoop, LoopResult, TargetSource
 from controller.safety import STATE_CODE, RUNNING
 from controller.telemetry import RunFolder, export_can_log, read_telemetry
 from controller.testdef import TestConfig, check_parts
-from controller.timing import enter_realtime, leave_realtime
+from controller.timing import enter_realtime, leave_realtime, not_requested
 
 log = logging.getLogger(__name__)
 
@@ -106,8 +105,14 @@ def compute_metrics(cfg: TestConfig, tel: np.ndarray, result: LoopResult | None,
 def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None, base_dir: Path | None,
              dbc: str | None = None, stop=None, progress: Callable[[dict], None] | None = None,
              reset_rig: bool = False, realtime_privileges: bool = True,
-             run_dir: Path | None = None) -> tuple[Path, dict[str, Any]]:
-    """Run one test; returns the run folder and its metrics. Expected errors raise before anything moves."""
+             run_dir: Path | None = None, cpu: int | None = None,
+             machine: dict[str, Any] | None = None) -> tuple[Path, dict[str, Any]]:
+    """Run one test; returns the run folder and its metrics. Expected errors raise before anything moves.
+
+    ``cpu`` pins the real-time loop (default: the last allowed CPU, :func:`controller.timing.default_cpu`).
+    ``machine`` is a machine check already made (:meth:`controller.machine_probe.MachineCheck.as_dict`,
+    with its probe and verdict); without one a real-time run records the kernel facts only.
+    """
     db = load_database(dbc)
     check_parts(cfg, "test definition")  # (load_test did this already for files; sweeps build in code)
     try:
@@ -122,8 +127,19 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
     run.write_text("config.toml", tomlconfig.dumps(cfg))
     meta = {"test": cfg.test.name, "bus": bus_spec.describe(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "start_wall_time": time.time(), "python": platform.python_version(), "host": platform.node()}
+    if machine is None and cfg.test.clock == "realtime":
+        from controller.machine_probe import MachineCheck
+        from controller.machine import read_facts
+
+        machine = MachineCheck(facts=read_facts()).as_dict()
+    if machine is not None:
+        meta["machine"] = machine
     run.write_json("run.json", meta)
     bus = busmod.open_bus(bus_spec)
+    if bus_spec.interface == busmod.HUB:
+        from controller.link.hub import read_status
+
+        meta["relay"] = read_status(bus_spec.hub_port)
     from controller.buscheck import check_bus
     from controller.errors import BusError
 
@@ -140,9 +156,13 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
     try:
         loop = ControlLoop(bus, link, cfg, source, run, progress=progress, stop=stop, reset_rig=reset_rig)
         if cfg.test.clock == "realtime" and realtime_privileges:
-            setup = enter_realtime()
-            meta["realtime"] = asdict(setup)
-            run.write_json("run.json", meta)
+            setup = enter_realtime(role="controller", cpu=cpu)
+            meta["realtime"] = setup.as_dict()
+            log.info("%s", setup.summary())
+        else:
+            meta["realtime"] = not_requested(
+                "controller", "lockstep clock" if cfg.test.clock != "realtime" else "--no-rt").as_dict()
+        run.write_json("run.json", meta)
         result = loop.execute()
     finally:
         if setup is not None:

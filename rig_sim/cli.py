@@ -13,7 +13,6 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import os
 import json
 import logging
 import sys
@@ -97,6 +96,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     # Everything the user can get wrong is checked before the bus is opened: nothing starts on error.
     if not args.rate > 0:
         raise ConfigError(f"expected --rate > 0 Hz, got {args.rate:g}", source="command line", key="--rate")
+    if args.cpu is not None and args.cpu < 0:
+        raise ConfigError(f"expected --cpu >= 0, got {args.cpu}", source="command line", key="--cpu")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"expected --duration > 0 s, got {args.duration:g}", source="command line",
                           key="--duration")
@@ -110,22 +111,27 @@ def cmd_run(args: argparse.Namespace) -> int:
     settings = _node_settings(args, cfg)
     spec = cliutil.bus_spec_from_args(args)
     stop = cliutil.install_stop_handlers()
-    bus = busmod.open_bus(spec)
-    if args.rt:
-        # Opt-in: SCHED_FIFO below the controller's priority, pinned to the first CPU (the controller
-        # takes the last). Not the default: on a 2-core PC three real-time processes (controller, rig,
-        # hub threads) ran into the kernel's real-time throttling and stalled the feedback for 50 ms.
-        from controller.timing import enter_realtime
+    bus = busmod.open_bus(spec)  # first: a hub it starts must not inherit the rig's pinning
+    # Real time by default (docs/machine.md): SCHED_FIFO below the controller's priority, pinned to
+    # the first allowed CPU; the controller spins on the last one, so they never share a CPU (the
+    # kernel throttles a CPU whose real-time tasks use more than 95 % of it). The rig blocks in recv
+    # between frames. Lockstep does not depend on timing: no privileges asked.
+    from controller.timing import RIG_PRIORITY, enter_realtime, not_requested
 
-        enter_realtime(priority=40, cpu=min(os.sched_getaffinity(0)))
+    if args.clock != "realtime":
+        rt = not_requested("rig", "lockstep clock")
+    elif args.no_rt:
+        rt = not_requested("rig", "--no-rt")
+    else:
+        rt = enter_realtime(priority=RIG_PRIORITY, cpu=args.cpu, role="rig")
     timer = None
     try:
         node = RigNode(bus, Link("RIG", db), plant, settings, FaultPlan(faults, seed=seed))
         for f in faults:
             log.info("fault planned: %s", f.describe())
         # One line on stdout that scripts and tests wait for.
-        print(f"{PROG}: ready on {spec.describe()}, clock {args.clock}, rig '{cfg.profile.name}'",
-              flush=True)
+        print(f"{PROG}: ready on {spec.describe()}, clock {args.clock}, rig '{cfg.profile.name}'; "
+              f"{rt.summary()}", flush=True)
         if args.duration:
             timer = threading.Timer(args.duration, stop.set)
             timer.daemon = True  # a SIGTERM before the end must not wait for the timer
@@ -135,7 +141,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         if timer is not None:
             timer.cancel()
         bus.shutdown()
+        if rt.requested:  # (matters when main() runs inside another program, e.g. a test)
+            from controller.timing import leave_realtime
+
+            leave_realtime()
     summary = report_summary(report)
+    summary["realtime"] = rt.as_dict()
     if args.report:
         try:
             Path(args.report).write_text(json.dumps(cliutil.sanitize(summary), indent=2))
@@ -237,8 +248,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop by itself after this wall time")
     p.add_argument("--report", metavar="FILE.json", help="write the exit summary here")
     p.add_argument("--dbc", metavar="FILE.dbc", help="protocol DBC (default: the shipped rths.dbc)")
-    p.add_argument("--rt", action="store_true",
-                   help="ask for SCHED_FIFO (priority 40) on the first CPU, mlockall (where permitted)")
+    p.add_argument("--no-rt", action="store_true",
+                   help="normal priority; default (real-time clock): SCHED_FIFO 40 pinned to the first "
+                        "allowed CPU, mlockall, where permitted (the ready line says what was granted)")
+    p.add_argument("--rt", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for scripts
+    p.add_argument("--cpu", type=int, metavar="N",
+                   help="pin the real-time rig to this CPU (default: the first allowed; the controller "
+                        "takes the last)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("describe", help="derived figures of a rig configuration")

@@ -23,6 +23,7 @@ print(f"| {sys.argv[1]} | {r['sent']} | {r['lost']} | {t['p50']:.0f} | {t['p90']
 PY
   sleep 2
 }
+"$py" "$(dirname "$0")/machine_speed.py" --repeat 1 | sed -n 1p   # which machine (issue 11, item 8)
 echo "| bus | frames | lost | p50 µs | p90 µs | p99 µs | max µs |"
 echo "|---|---|---|---|---|---|---|"
 for i in $(seq "$repeat"); do row "loopback hub (python-can-remote)" --interface hub; done

@@ -80,6 +80,9 @@ def main() -> int:
     ap.add_argument("--cycles", type=int, default=20000)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
+    from controller.machine import calibrate, calibration_line
+
+    print(calibration_line(calibrate()), flush=True)  # beside the figures: which machine (issue 11, item 8)
     results: dict[str, list[np.ndarray]] = {}
     for _ in range(args.repeat):
         for name, fn in stages(args.cycles).items():

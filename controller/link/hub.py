@@ -12,23 +12,30 @@ and both connect to the first.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import can
 
 from controller.errors import BusError
+from controller.timing import HUB_PRIORITY, enter_realtime, not_requested
 
 log = logging.getLogger(__name__)
 
 HOST = "127.0.0.1"
 HUB_CHANNEL = "rths-hub"
 EXIT_PORT_BUSY = 3
+RT_ENV = "RTHS_HUB_RT"    # "0": a hub started by this program runs at normal priority
+CPU_ENV = "RTHS_HUB_CPU"  # the CPU a hub started by this program is pinned to
 
 
 def url(port: int) -> str:
@@ -44,8 +51,29 @@ def port_open(port: int, timeout_s: float = 0.2) -> bool:
         return False
 
 
+def status_path(port: int) -> Path:
+    """Where a running hub says who it is and what real-time setup it got (removed when it exits)."""
+    return Path(tempfile.gettempdir()) / f"rths-hub-{port}.json"
+
+
+def read_status(port: int) -> dict | None:
+    """The status of the hub on ``port`` (pid, real-time setup), or None if none is recorded or its
+    process has gone."""
+    try:
+        data = json.loads(status_path(port).read_text())
+        pid = int(data["pid"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not Path(f"/proc/{pid}").exists():
+        return None
+    return data
+
+
 def ensure_hub(port: int, *, start_timeout_s: float = 10.0) -> None:
-    """Make sure a hub listens on ``port``, starting one if none does."""
+    """Make sure a hub listens on ``port``, starting one if none does.
+
+    The hub asks for real-time priority by default (``--no-rt`` or ``RTHS_HUB_RT=0`` in the
+    environment of the program that starts it: normal priority); what it got is logged here once."""
     if port_open(port):
         return
     log.info("starting loopback hub on %s", url(port))
@@ -56,9 +84,18 @@ def ensure_hub(port: int, *, start_timeout_s: float = 10.0) -> None:
     deadline = time.monotonic() + start_timeout_s
     while time.monotonic() < deadline:
         if port_open(port):
+            _log_status(port)
             return
         time.sleep(0.02)
     raise BusError(f"the loopback hub did not start on {url(port)} within {start_timeout_s:g} s")
+
+
+def _log_status(port: int, wait_s: float = 1.0) -> None:
+    """Log the real-time line of the hub just started (it writes its status right after binding)."""
+    deadline = time.monotonic() + wait_s
+    while (status := read_status(port)) is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    log.info("hub: %s", (status or {}).get("realtime", {}).get("summary", "no real-time record"))
 
 
 def open_client(port: int, *, retry_s: float = 5.0) -> can.BusABC:
@@ -122,8 +159,10 @@ def connect(port: int, *, checked: bool = False) -> can.BusABC:
 
 
 def serve(port: int, *, idle_exit_s: float = 1.5, startup_grace_s: float = 15.0,
-          stop: threading.Event | None = None) -> int:
-    """Run the hub until it has been without clients for ``idle_exit_s`` (or ``stop`` is set)."""
+          stop: threading.Event | None = None, on_bound=None) -> int:
+    """Run the hub until it has been without clients for ``idle_exit_s`` (or ``stop`` is set).
+
+    ``on_bound()`` is called once the port is ours (not by a hub that lost the race for it)."""
     from can_remote.server import RemoteServer
 
     try:
@@ -132,6 +171,8 @@ def serve(port: int, *, idle_exit_s: float = 1.5, startup_grace_s: float = 15.0,
     except OSError as err:
         log.warning("hub: cannot bind %s:%d: %s", HOST, port, err)
         return EXIT_PORT_BUSY
+    if on_bound is not None:
+        on_bound()
     stop = stop or threading.Event()
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True)
     thread.start()
@@ -167,6 +208,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="exit this many seconds after the last client left (default 1.5)")
     parser.add_argument("--startup-grace", type=float, default=15.0, metavar="S",
                         help="exit if no client connects within this time (default 15)")
+    parser.add_argument("--no-rt", action="store_true",
+                        help=f"normal priority (also {RT_ENV}=0); default: SCHED_FIFO {HUB_PRIORITY} "
+                             f"pinned with the rig to the first allowed CPU, where permitted")
+    parser.add_argument("--cpu", type=int, metavar="N",
+                        help=f"pin to this CPU (also {CPU_ENV}=N; default: the first allowed CPU)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="hub: %(message)s")
 
@@ -174,7 +220,39 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, lambda *_: stop.set())
-    return serve(args.port, idle_exit_s=args.idle_exit, startup_grace_s=args.startup_grace, stop=stop)
+    # Real time before the server exists: its threads (one pair per client) inherit the policy and CPU.
+    if args.no_rt or os.environ.get(RT_ENV, "1").strip() in ("0", "no", "false"):
+        setup = not_requested("hub", "--no-rt" if args.no_rt else f"{RT_ENV}=0")
+    else:
+        cpu = args.cpu
+        if cpu is None and os.environ.get(CPU_ENV, "").strip():
+            try:
+                cpu = int(os.environ[CPU_ENV])
+            except ValueError:
+                parser.error(f"{CPU_ENV}: expected a CPU number, got {os.environ[CPU_ENV]!r}")
+        setup = enter_realtime(priority=HUB_PRIORITY, cpu=cpu, role="hub")
+    if setup.mlockall:  # locked memory includes every thread's stack: 1 MiB each, not the 8 MiB default
+        threading.stack_size(1 << 20)
+    print(f"hub: {setup.summary()}", file=sys.stderr, flush=True)
+    status = status_path(args.port)
+
+    def write_status() -> None:
+        tmp = status.with_name(status.name + f".{os.getpid()}.tmp")
+        try:
+            tmp.write_text(json.dumps({"pid": os.getpid(), "port": args.port, "realtime": setup.as_dict()}))
+            tmp.replace(status)
+        except OSError as err:
+            log.warning("cannot write %s: %s", status, err)
+
+    try:
+        return serve(args.port, idle_exit_s=args.idle_exit, startup_grace_s=args.startup_grace, stop=stop,
+                     on_bound=write_status)
+    finally:
+        try:
+            if json.loads(status.read_text())["pid"] == os.getpid():
+                status.unlink()
+        except (OSError, ValueError, KeyError):
+            pass
 
 
 if __name__ == "__main__":
