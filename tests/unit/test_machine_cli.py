@@ -261,5 +261,10 @@ def test_run_json_records_the_machine_and_the_real_time_setup(tmp_path, clock):
         facts = info["machine"]["facts"]  # a real-time run records the facts without a probe
         assert facts["kernel"] == os.uname().release and "preemption" in facts
         assert info["machine"]["probe"] is None
+        from controller.report import build_comparison_report, build_report
+
+        assert "RT throttling" in build_report(run_dir).read_text()  # the report's setup section
+        html = build_comparison_report([run_dir], ["a"], tmp_path / "cmp.html").read_text()
+        assert "RT throttling" in html and "controller real time" in html
     else:
         assert info["realtime"]["why_not"] == "lockstep clock" and "machine" not in info
