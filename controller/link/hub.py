@@ -110,11 +110,20 @@ def open_client(port: int, *, retry_s: float = 5.0) -> can.BusABC:
         ensure_hub(port)
         ok, why = looks_like_hub(port)
         if ok:
-            return connect(port, checked=True)
-        transient = why.startswith(("[Errno 104]", "[Errno 111]", "connection closed")) or "reset" in why
-        if not transient or time.monotonic() > deadline:
+            try:
+                return connect(port, checked=True)
+            except BusError as err:  # the hub may start exiting between the probe and the connect
+                why = str(err.__cause__ or err)
+                if not _transient(why) or time.monotonic() > deadline:
+                    raise
+        elif not _transient(why) or time.monotonic() > deadline:
             raise _busy(port, why)
         time.sleep(0.2)
+
+
+def _transient(why: str) -> bool:
+    """A refused or reset connection: a hub that is just exiting, not a foreign listener."""
+    return why.startswith(("[Errno 104]", "[Errno 111]", "connection closed")) or "reset" in why
 
 
 def _busy(port: int, why: str) -> BusError:
