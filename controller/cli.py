@@ -122,7 +122,7 @@ def _no_rt_hub(args: argparse.Namespace) -> None:
 def _probe_or_stop(cfg, base_dir, args):
     """``rths run --probe``: the machine check of this test; None (after saying why) on CANNOT HOLD
     without --force."""
-    from controller.machine import CANNOT
+    from controller.machine_verdict import CANNOT
     from controller.machine_probe import machine_check
 
     check = machine_check(cfg, base_dir, duration_s=args.probe_duration, realtime=not args.no_rt, cpu=args.cpu,
@@ -276,7 +276,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     """Machine check, capability check of the interface, and (unless --no-rig) a dry run against the rig."""
     from controller.buscheck import check_bus
     from controller.link import bus as busmod
-    from controller.machine import CANNOT
+    from controller.machine_verdict import CANNOT
 
     _no_rt_hub(args)
     machine = _check_machine(args)

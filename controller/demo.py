@@ -310,7 +310,7 @@ def _check_machine(configs, *, inproc: bool, probe: bool, duration_s: float, rea
                    force: bool, say: Callable[[str], None]) -> dict[str, Any]:
     """The machine check before anything starts: facts, and in real time the probe of the case with
     the most work (the first compensated one) and its verdict."""
-    from controller.machine import CANNOT
+    from controller.machine_verdict import CANNOT
     from controller.machine_probe import machine_check
 
     if inproc or not probe:

@@ -10,7 +10,8 @@ classify a ``RIG_Feedback`` frame, target, compensate, control, safety checks, e
 pre-encoded by a rig-side Link, the measurement comes from a first-order stand-in of the actuator,
 the encoded command goes nowhere.
 
-:func:`machine_check` adds the kernel facts and the verdict (:mod:`controller.machine`).
+:func:`machine_check` adds the kernel facts (:mod:`controller.machine`) and the verdict
+(:mod:`controller.machine_verdict`).
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from controller import machine as mc
+from controller import machine_verdict as mv
 from controller.errors import ConfigError
 from controller.timing import DeadlineClock, enter_realtime, leave_realtime, not_requested
 
@@ -49,7 +51,7 @@ def _longest_run(mask: np.ndarray) -> int:
 
 
 def run_probe(cfg, base_dir: Path | None = None, *, duration_s: float = DEFAULT_PROBE_S, realtime: bool = True,
-              cpu: int | None = None, dbc: str | None = None) -> mc.ProbeResult:
+              cpu: int | None = None, dbc: str | None = None) -> mv.ProbeResult:
     """Run the per-cycle work of test ``cfg`` for ``duration_s`` at its rate; return what was measured.
 
     ``realtime`` asks for the loop's real-time setup (SCHED_FIFO, pinning to ``cpu`` or the
@@ -139,7 +141,7 @@ def run_probe(cfg, base_dir: Path | None = None, *, duration_s: float = DEFAULT_
                 leave_realtime()
             run.close()
     late_mask = lateness > late_ns
-    return mc.ProbeResult(
+    return mv.ProbeResult(
         rate_hz=rate_hz, duration_s=duration_s, cycles=n, lateness_us=_pct(lateness), compute_us=_pct(compute),
         late_cycles=int(late_mask.sum()), late_over_half_period=int((lateness > 0.5 * dt * 1e9).sum()),
         longest_late_run=_longest_run(late_mask), missed_deadlines=int(skipped),
@@ -154,8 +156,8 @@ class MachineCheck:
     """Facts, optionally a probe and its verdict, optionally the speed calibration."""
 
     facts: mc.MachineFacts
-    probe: mc.ProbeResult | None = None
-    verdict: mc.MachineVerdict | None = None
+    probe: mv.ProbeResult | None = None
+    verdict: mv.MachineVerdict | None = None
     calibration: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -169,9 +171,9 @@ class MachineCheck:
             out.append(mc.calibration_line(self.calibration))
         if self.probe:
             out.append(self.probe.realtime.get("summary", ""))
-            out.append(mc.format_probe(self.probe))
+            out.append(mv.format_probe(self.probe))
         if self.verdict:
-            out += mc.format_verdict(self.verdict)
+            out += mv.format_verdict(self.verdict)
         return [line for line in out if line]
 
 
@@ -186,5 +188,5 @@ def machine_check(cfg=None, base_dir: Path | None = None, *, probe: bool = True,
         if cfg is None:
             raise ValueError("machine_check(probe=True) needs the test configuration to probe")
         result.probe = run_probe(cfg, base_dir, duration_s=duration_s, realtime=realtime, cpu=cpu, dbc=dbc)
-        result.verdict = mc.judge(result.probe, result.facts)
+        result.verdict = mv.judge(result.probe, result.facts)
     return result

@@ -162,7 +162,8 @@ def test_rths_demo_real_time_end_to_end(tmp_path, hub_port):
     """`rths demo`: rig-sim as a process on the embedded default bus, both cases, report, no leftovers."""
     out = tmp_path / "demo"
     t0 = time.monotonic()
-    proc = subprocess.run(program("rths") + ["demo", "--out", str(out), "--json", "--no-rt"],
+    # --force: this tests the demo's pipeline; the machine check's verdict has its own tests
+    proc = subprocess.run(program("rths") + ["demo", "--out", str(out), "--json", "--no-rt", "--force"],
                           capture_output=True, text=True, timeout=300)
     wall = time.monotonic() - t0
     assert proc.returncode == 0, proc.stderr[-3000:]

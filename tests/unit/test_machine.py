@@ -10,6 +10,7 @@ import os
 import pytest
 
 from controller import machine as mc
+from controller import machine_verdict as mv
 from controller import timing
 from controller.link import bus as busmod
 
@@ -134,14 +135,14 @@ def test_facts_of_this_machine_read_without_error():
 T_US = 1000.0
 
 
-def _probe(**kw) -> mc.ProbeResult:
+def _probe(**kw) -> mv.ProbeResult:
     """A probe that passes every rule at 1 kHz (each test breaks one)."""
     base = dict(rate_hz=1000.0, duration_s=2.0, cycles=2000, lateness_us={"p50": 1.0, "p99": 10.0, "max": 300.0},
                 compute_us={"p50": 100.0, "p99": 250.0, "max": 600.0}, late_cycles=2, late_over_half_period=2,
                 longest_late_run=1, missed_deadlines=0, cpu_share=0.35, late_fraction=0.5, overrun_streak=20,
                 spin_margin_us=200.0, steal_pct=0.0, realtime={"requested": True, "sched_fifo": True})
     base.update(kw)
-    return mc.ProbeResult(**base)
+    return mv.ProbeResult(**base)
 
 
 FACTS = mc.MachineFacts(rt_runtime_us=950000, rt_period_us=1000000, affinity=[0, 1], preempt_build="rt",
@@ -149,8 +150,8 @@ FACTS = mc.MachineFacts(rt_runtime_us=950000, rt_period_us=1000000, affinity=[0,
 
 
 def test_a_probe_within_every_requirement_is_ok():
-    v = mc.judge(_probe(), FACTS)
-    assert v.level == mc.OK and v.reasons == [] and v.headline == "OK"
+    v = mv.judge(_probe(), FACTS)
+    assert v.level == mv.OK and v.reasons == [] and v.headline == "OK"
 
 
 @pytest.mark.parametrize("change, words", [
@@ -162,8 +163,8 @@ def test_a_probe_within_every_requirement_is_ok():
     ({"steal_pct": 5.5}, "hypervisor"),
 ])
 def test_each_marginal_rule(change, words):
-    v = mc.judge(_probe(**change), FACTS)
-    assert v.level == mc.MARGINAL, v.reasons
+    v = mv.judge(_probe(**change), FACTS)
+    assert v.level == mv.MARGINAL, v.reasons
     assert len(v.reasons) == 1 and words in v.reasons[0]
 
 
@@ -171,9 +172,9 @@ def test_marginal_thresholds_are_the_loop_requirements_at_the_boundary():
     # 150 us p50, 400 us p99, 50 us lateness p99 at 1 kHz (issue 11 item 1): equal is still OK
     at = _probe(compute_us={"p50": 150.0, "p99": 400.0, "max": 600.0},
                 lateness_us={"p50": 1.0, "p99": 50.0, "max": 300.0}, late_cycles=20, longest_late_run=9)
-    assert mc.judge(at, FACTS).level == mc.OK
+    assert mv.judge(at, FACTS).level == mv.OK
     # the thresholds scale with the period: the same figures at 2 kHz are marginal
-    assert mc.judge(dataclasses.replace(at, rate_hz=2000.0), FACTS).level == mc.MARGINAL
+    assert mv.judge(dataclasses.replace(at, rate_hz=2000.0), FACTS).level == mv.MARGINAL
 
 
 @pytest.mark.parametrize("change, words", [
@@ -183,33 +184,33 @@ def test_marginal_thresholds_are_the_loop_requirements_at_the_boundary():
     ({"late_cycles": 1160}, "expects an overrun-streak abort"),
 ])
 def test_each_cannot_hold_rule(change, words):
-    v = mc.judge(_probe(**change), FACTS)
-    assert v.level == mc.CANNOT and v.headline == "CANNOT HOLD 1000 Hz"
+    v = mv.judge(_probe(**change), FACTS)
+    assert v.level == mv.CANNOT and v.headline == "CANNOT HOLD 1000 Hz"
     assert any(words in r for r in v.reasons), v.reasons
 
 
 def test_cpu_budget_without_fifo_is_the_whole_cpu():
     # without SCHED_FIFO nothing throttles: 96 % is marginal work, not a throttled loop
-    v = mc.judge(_probe(cpu_share=0.96, realtime={"requested": True, "sched_fifo": False}), FACTS)
-    assert v.level == mc.OK and any("SCHED_FIFO was refused" in n for n in v.notes)
-    v = mc.judge(_probe(cpu_share=1.0, realtime={"requested": True, "sched_fifo": False}), FACTS)
-    assert v.level == mc.CANNOT
+    v = mv.judge(_probe(cpu_share=0.96, realtime={"requested": True, "sched_fifo": False}), FACTS)
+    assert v.level == mv.OK and any("SCHED_FIFO was refused" in n for n in v.notes)
+    v = mv.judge(_probe(cpu_share=1.0, realtime={"requested": True, "sched_fifo": False}), FACTS)
+    assert v.level == mv.CANNOT
 
 
 def test_abort_share_follows_from_the_overrun_streak():
     # n q^S = 1 for a 60-s test: 60 000 cycles at 1 kHz, S = 20 -> q = 60000^(-1/20)
-    q = mc.abort_late_share(1000.0, 20)
+    q = mv.abort_late_share(1000.0, 20)
     assert q == pytest.approx(60000 ** (-1 / 20)) and 0.57 < q < 0.58
     assert 60000 * q ** 20 == pytest.approx(1.0)
     just_below = _probe(late_cycles=int(q * 2000) - 1)
-    assert mc.judge(just_below, FACTS).level == mc.MARGINAL
+    assert mv.judge(just_below, FACTS).level == mv.MARGINAL
 
 
 def test_a_non_preemptible_kernel_is_noted_not_judged():
     facts = dataclasses.replace(FACTS, preempt_build="dynamic", preempt_active="unknown (debugfs not mounted)",
                                 preempt_config_default="none")
-    v = mc.judge(_probe(), facts)
-    assert v.level == mc.OK and any("not preempted" in n for n in v.notes)
+    v = mv.judge(_probe(), facts)
+    assert v.level == mv.OK and any("not preempted" in n for n in v.notes)
 
 
 # ------------------------------------------------------------------------------------ the probe
@@ -245,7 +246,7 @@ def test_probe_runs_the_loop_work_and_returns_sane_fields(no_bus):
     assert (p.late_fraction, p.overrun_streak) == (cfg.safety.late_fraction, cfg.safety.overrun_streak)
     assert any("osi" in w for w in p.workload) and any("HybridSource" in w for w in p.workload)
     assert p.realtime["requested"] is False
-    assert mc.judge(p, mc.read_facts()).level in (mc.OK, mc.MARGINAL, mc.CANNOT)
+    assert mv.judge(p, mc.read_facts()).level in (mv.OK, mv.MARGINAL, mv.CANNOT)
 
 
 def test_probe_leaves_real_time_as_it_found_it(no_bus):

@@ -14,6 +14,7 @@ import pytest
 
 from controller import cli as rths_cli
 from controller import machine as mc
+from controller import machine_verdict as mv
 from tests.conftest import REPO, program
 
 
@@ -55,9 +56,9 @@ def test_check_machine_only_prints_facts_probe_and_verdict(capsys, keep_signal_h
     m = got["machine"]
     assert m["facts"]["kernel"] == os.uname().release
     assert m["probe"]["cycles"] == 200 and m["probe"]["realtime"]["requested"] is False
-    assert m["verdict"]["level"] in (mc.OK, mc.MARGINAL, mc.CANNOT)
+    assert m["verdict"]["level"] in (mv.OK, mv.MARGINAL, mv.CANNOT)
     # exit status follows the verdict: only CANNOT HOLD fails the check
-    assert code == (1 if m["verdict"]["level"] == mc.CANNOT else 0)
+    assert code == (1 if m["verdict"]["level"] == mv.CANNOT else 0)
     assert got["ok"] is (code == 0)
 
 
@@ -88,12 +89,12 @@ def test_check_fails_on_cannot_hold(capsys, monkeypatch):
 def _cannot_check(*_a, **_k):
     from controller.machine_probe import MachineCheck
 
-    p = mc.ProbeResult(rate_hz=1000.0, duration_s=2.0, cycles=2000, lateness_us={"p50": 1, "p99": 9, "max": 9},
+    p = mv.ProbeResult(rate_hz=1000.0, duration_s=2.0, cycles=2000, lateness_us={"p50": 1, "p99": 9, "max": 9},
                        compute_us={"p50": 900.0, "p99": 1200.0, "max": 1500.0}, late_cycles=0,
                        late_over_half_period=0, longest_late_run=0, missed_deadlines=0, cpu_share=0.99,
                        late_fraction=0.5, overrun_streak=20, spin_margin_us=200.0, realtime={"requested": True})
     facts = mc.read_facts()
-    return MachineCheck(facts=facts, probe=p, verdict=mc.judge(p, facts))
+    return MachineCheck(facts=facts, probe=p, verdict=mv.judge(p, facts))
 
 
 def test_demo_stops_before_the_rig_on_cannot_hold(tmp_path, monkeypatch, capsys, keep_signal_handlers):
