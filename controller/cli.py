@@ -122,8 +122,8 @@ def _no_rt_hub(args: argparse.Namespace) -> None:
 def _probe_or_stop(cfg, base_dir, args):
     """``rths run --probe``: the machine check of this test; None (after saying why) on CANNOT HOLD
     without --force."""
-    from controller.machine_verdict import CANNOT
     from controller.machine_probe import machine_check
+    from controller.machine_verdict import CANNOT
 
     check = machine_check(cfg, base_dir, duration_s=args.probe_duration, realtime=not args.no_rt, cpu=args.cpu,
                           dbc=args.dbc)

@@ -234,7 +234,9 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     rig_args = [*bus_args, "--watchdog", str(DEMO_RIG_WATCHDOG_S)]
     rig_args += ["--cpu", str(rig_cpu)] if realtime_privileges and rig_cpu is not None else []
     rig_args += [] if realtime_privileges else ["--no-rt"]
-    rig_env = {} if realtime_privileges else {"RTHS_HUB_RT": "0"}
+    # a hub the rig starts: beside the rig (its CPU), or at normal priority with --no-rt
+    rig_env = {"RTHS_HUB_RT": "0"} if not realtime_privileges else (
+        {"RTHS_HUB_CPU": str(rig_cpu)} if rig_cpu is not None else {})
     for i, (case, cfg, path) in enumerate(configs, 1):
         if stop is not None and stop.is_set():
             result.problems.append("interrupted before all cases ran")

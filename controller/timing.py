@@ -179,7 +179,7 @@ def enter_realtime(*, priority: int = CONTROLLER_PRIORITY, cpu: int | None = Non
                 _saved_affinity = before
             setup.cpu = cpu
             granted.append(f"CPU {cpu}")
-        except (AttributeError, OSError) as err:
+        except (AttributeError, OSError, ValueError, OverflowError) as err:
             refused.append(f"CPU {cpu}")
             notes.append(f"CPU pinning to {cpu} refused: {err}")
     if use_fifo:

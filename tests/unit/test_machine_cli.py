@@ -122,8 +122,9 @@ def test_demo_force_goes_on_to_start_the_rig(tmp_path, monkeypatch):
     class Started(Exception):
         pass
 
-    def fake_rig(args, *_a, **_k):
+    def fake_rig(args, _log, _say, env=None):
         started.append(list(args))
+        started.append(env)
         raise Started
 
     monkeypatch.setattr(demo, "_start_rig", fake_rig)
@@ -135,6 +136,7 @@ def test_demo_force_goes_on_to_start_the_rig(tmp_path, monkeypatch):
     # the rig: real time, on another CPU than the controller's when there is one
     rig_cpu = cpus[0] if len(cpus) > 1 else cpus[-1]
     assert "--no-rt" not in started[0] and started[0][-2:] == ["--cpu", str(rig_cpu)]
+    assert started[1] == {"RTHS_HUB_CPU": str(rig_cpu)}  # a hub the rig starts sits beside it
 
 
 def test_demo_without_rt_starts_the_rig_without_rt(tmp_path, monkeypatch):
