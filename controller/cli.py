@@ -550,6 +550,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
                             ("--can-context", args.can_context)):
             if value is not None:
                 bus_args += [flag, str(value)]
+    if args.realtime:
+        _no_rt_hub(args)
     stop = cliutil.install_stop_handlers()
     result = cmp.run_compare(scenario, specs=specs, seeds=seeds, out_dir=Path(args.out) if args.out else None,
                              realtime=args.realtime, bus_spec=spec, bus_args=bus_args,

@@ -205,7 +205,9 @@ def test_realtime_compare_over_the_hub(hub_port, tmp_path):
                     '[target]\nkind = "sine"\namplitude_m = 0.005\nfrequency_hz = 1.0\nduration_s = 4.0\n'
                     'taper_s = 0.5\n[control]\nlaw = "pid"\n')
     out = subprocess.run(program("rths") + ["compare", str(scen), "--realtime", "--interface", "hub",
-                                             "--compensators", "none,osi", "--no-rt", "--no-plots", "--json",
+                                             # real time as by default (controller, rig, hub): with
+                                             # --no-rt both runs aborted at load 4.7 here, on main too
+                                             "--compensators", "none,osi", "--no-plots", "--json",
                                              "--out", str(tmp_path / "out"),
                                              # a shared test machine stalls: this test is about the
                                              # tool, not timing (tests/integration/test_controller_run.py)
