@@ -8,6 +8,10 @@ nobody connects at all within the start-up grace. It binds 127.0.0.1 only.
 
 If two programs start at the same instant, both may spawn a hub; the second cannot bind, exits at once,
 and both connect to the first.
+
+The hub is on the loop path (every frame passes through it), so it asks for SCHED_FIFO 45 pinned to the
+first allowed CPU, beside the rig and away from the controller's (docs/machine.md), unless ``--no-rt``
+or ``RTHS_HUB_RT=0``; while it runs, ``$TMPDIR/rths-hub-<port>.json`` says what it got.
 """
 from __future__ import annotations
 
