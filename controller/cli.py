@@ -86,7 +86,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides["test.bitrate_bit_per_s"] = args.bitrate
     if args.no_report:
         overrides["output.report"] = False
-    cfg = load_test(args.test, overrides)
+    cfg = load_test(args.test, overrides, faults=args.fault or ())
     spec = cliutil.bus_spec_from_args(args)
     stop = cliutil.install_stop_handlers()
     progress, close = _progress_bar(cfg, args)
@@ -534,6 +534,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("test", metavar="TEST.toml", help="test definition")
     add_test_options(p)
     p.add_argument("--no-report", action="store_true", help="skip plots and report.html")
+    p.add_argument("--fault", action="append", metavar="KIND[:k=v,...]",
+                   help="inject a controller-side fault, repeatable (lockstep: deterministic): "
+                        "stall:at_s=S,duration_s=S (no command, no feedback read for that long); "
+                        "late_feedback:fraction=0.3,max_cycles=2,seed=N (feedback 1..max_cycles cycles "
+                        "late); jitter:max_s=S,fraction=0.1,seed=N (cycles start up to max_s late); "
+                        "late_feedback and jitter also take at_s, duration_s. at_s is test time")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(

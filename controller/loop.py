@@ -27,6 +27,7 @@ import numpy as np
 from controller import safety as sf
 from controller.compensation import create as create_compensator
 from controller.control.law import DIAGNOSTIC_KEYS as LAW_DIAGNOSTIC_KEYS, DisplacementLaw
+from controller.faultinject import CycleInjector, faults_from_tables
 from controller.link import codec
 from controller.telemetry import RunFolder
 from controller.testdef import TestConfig
@@ -45,6 +46,8 @@ BAD_FEEDBACK = frozenset((codec.CRC_ERROR, codec.COUNTER_REPEAT, codec.WRONG_LEN
 # wait, feedback_timeout_s * 200, made a controller started before its rig wait 20 s, and an abort
 # after the rig died wait 40 x 20 s in _release). A missed reply here only skips to the next command.
 NULL_ECHO_TIMEOUT_S = 0.1
+# A run that stalls this often has more to say than its stall events: the rest are only counted.
+MAX_STALL_EVENTS = 1000
 
 
 class TargetSource(Protocol):
@@ -85,6 +88,9 @@ class LoopResult:
     indications: dict[str, int]
     realtime_notes: tuple[str, ...] = ()
     events: list[dict[str, Any]] = field(default_factory=list)
+    stalls: int = 0                       # cycles that started more than a period late
+    missed_cycles: int = 0                # the deadlines they skipped
+    injection: dict[str, Any] | None = None  # what the fault injector did (None: nothing injected)
 
 
 def _cosine_ramp(start_m: float, end_m: float, j: int, n: int) -> float:
@@ -112,6 +118,8 @@ class ControlLoop:
         self.law = DisplacementLaw(cfg.control, self.dt_s)
         self.comp = create_compensator(cfg.compensation.name, self.dt_s, cfg.compensation.params)
         self._stale_is_missing = bool(getattr(self.comp, "STALE_MEASUREMENT_IS_MISSING", False))
+        self._stale_passed = int(getattr(self.comp, "STALE_CYCLES_PASSED", 0))
+        self._stale_run = 0  # RUNNING cycles in a row without a new sample
         self._echo_wait_s = float(cfg.test.echo_wait_s)
         self.safety = sf.SafetyMonitor(cfg.safety, self.dt_s)
         self._law_keys = tuple(LAW_DIAGNOSTIC_KEYS)  # the run folder schema uses the same order
@@ -132,6 +140,17 @@ class ControlLoop:
         self._last_start_ns: int | None = None
         self._events: list[dict[str, Any]] = []
         self._cmd_counter = 0
+        # Stalls: a cycle that starts more than a period late skips deadlines (DeadlineClock). The
+        # command's cycle_count is the controller's clock tick, cycle + the deadlines skipped so far,
+        # so that a lockstep rig integrates the gap; the test itself pauses (the target and the
+        # numerical substructure advance per executed cycle). The cycle after the one that resumed
+        # reads the first measurement taken after the gap: the adaptive parts are told then.
+        self._period_ns = int(round(self.dt_s * 1e9))
+        self._missed_ticks = 0
+        self._gap_pending = False
+        self.stalls = 0
+        faults = faults_from_tables(cfg.faults, "test definition")
+        self._inject = CycleInjector(faults, self.dt_s, cfg.test.seed) if faults else None
 
     # ----------------------------------------------------------------- frames
     def _now_s(self, ns: int) -> float:
@@ -228,7 +247,8 @@ class ControlLoop:
             final_state=self.state, abort_reason=abort.reason if abort else None,
             abort_detail=abort.detail if abort else "", cycles=self.cycle, running_slice=running,
             rig_first_fault=FAULT_NAMES.get(self.rig_first_fault), indications=dict(self.safety.indications),
-            events=self._events)
+            events=self._events, stalls=self.stalls, missed_cycles=self._missed_ticks,
+            injection=self._inject.summary() if self._inject is not None else None)
 
     def dry_run(self, duration_s: float) -> dict[str, Any]:
         """Check the whole chain without arming the rig: null commands only (the valve stays at null
@@ -258,7 +278,7 @@ class ControlLoop:
         ``feedback_timeout_s * 200`` of wall time: a lockstep rig may be slow)."""
         self._send("RTHS_Command", {"command_mode": 1 if active else 0,
                                     "valve_cmd_v": max(-10.0, min(10.0, valve_v)),
-                                    "cycle_count": self.cycle & 0xFFFFFFFF})
+                                    "cycle_count": (self.cycle + self._missed_ticks) & 0xFFFFFFFF})
         if self.lockstep:
             self.fb_new = False
             self._wait_echo(self.cfg.safety.feedback_timeout_s * 200 if echo_timeout_s is None
@@ -354,7 +374,23 @@ class ControlLoop:
         """One controller period. ``fixed_target`` is the ramp set-point (None: follow the source)."""
         if self.stop is not None and self.stop.is_set():
             return sf.Verdict(sf.STOP, "interrupted", "operator interrupt")
-        lateness_ns = 0 if self.lockstep else self._clock.wait()
+        running = state == sf.RUNNING
+        inject = self._inject if running else None  # injected faults act on RUNNING cycles
+        delay_s = 0.0 if inject is None else inject.delay_s(j)
+        if self.lockstep:  # an injected lateness is not waited for; its skipped deadlines are counted
+            lateness_ns = int(round(delay_s * 1e9))
+            missed = lateness_ns // self._period_ns
+        else:
+            if delay_s > 0.0:  # start late: sleep past this cycle's deadline
+                time.sleep(max(0, self._clock.time_left_ns()) * 1e-9 + delay_s)
+            skipped = self._clock.skipped
+            lateness_ns = self._clock.wait()
+            missed = self._clock.skipped - skipped
+        if self._gap_pending:  # this cycle reads the first measurement taken after a gap
+            self._gap_pending = False
+            self.law.interrupted()
+        if missed:
+            self._stalled(state, j, missed, lateness_ns, delay_s > 0.0)
         t_start = time.perf_counter_ns()
         period_ns = 0 if self._last_start_ns is None else t_start - self._last_start_ns
         self._last_start_ns = t_start
@@ -372,22 +408,29 @@ class ControlLoop:
         x_m = self.fb_disp_m
         f_n = self.fb_force_n
         age_s = math.inf if self.fb_ns is None else (t_work - self.fb_ns) * 1e-9
+        fresh = fb_new or self.lockstep  # lockstep: the reply to the last command, always waited for
+        check_age_s = 0.0 if self.lockstep else age_s
+        if inject is not None and inject.late_feedback:  # the sample as it would arrive, late or not
+            x_m, f_n, fresh, age_cycles = inject.feedback(j, x_m, f_n, fresh)
+            fb_new = fresh
+            if self.lockstep:
+                check_age_s = age_s = age_cycles * self.dt_s
         # 3.-5. target, compensation, control
-        running = state == sf.RUNNING
         if running:
             target = self.source.target_m(j)
-            stale = not (fb_new or self.lockstep)
-            command = self.comp.step(target, math.nan if stale and self._stale_is_missing else x_m)
+            self._stale_run = 0 if fresh else self._stale_run + 1
+            missing = self._stale_is_missing and self._stale_run > self._stale_passed
+            command = self.comp.step(target, math.nan if missing else x_m)
         else:
             target = fixed_target
             command = fixed_target
         self._last_target = target
         valve = self.law.step(command, x_m, f_n) if math.isfinite(x_m) else 0.0
         # 2. safety (after the numbers exist, so non-finite results are caught before sending)
-        late = (not self.lockstep) and lateness_ns > self.cfg.safety.late_fraction * self._clock.period_ns
+        late = lateness_ns > self.cfg.safety.late_fraction * self._period_ns
         verdict = self.safety.check(
-            cycle=self.cycle, feedback_new=fb_new or self.lockstep,
-            feedback_age_s=0.0 if self.lockstep else age_s, measured_m=x_m, force_n=f_n,
+            cycle=self.cycle, feedback_new=fresh,
+            feedback_age_s=check_age_s, measured_m=x_m, force_n=f_n,
             target_m=target, command_m=command, valve_v=valve, late=late, tracking=running,
             rig_fault=FAULT_NAMES.get(self.rig_first_fault, "?") if self.rig_state == RIG_FAULT else None)
         if verdict is not None and verdict.level == sf.STOP:
@@ -409,6 +452,17 @@ class ControlLoop:
             self.progress({"state": state, "cycle": self.cycle, "t_s": self.cycle * self.dt_s,
                            "error_m": target - x_m})
         return None
+
+    def _stalled(self, state: str, j: int, missed: int, lateness_ns: int, injected: bool) -> None:
+        """This cycle starts ``missed`` deadlines late: the tick jumps, the next cycle is told."""
+        self._missed_ticks += missed
+        self._gap_pending = True
+        self.stalls += 1
+        if self.stalls <= MAX_STALL_EVENTS:
+            self._event("stall", state=state, running_cycle=j if state == sf.RUNNING else None,
+                        missed_cycles=missed, lateness_s=lateness_ns * 1e-9, injected=injected)
+            if self.stalls == MAX_STALL_EVENTS:
+                log.warning("%d stalls: further ones are counted, not recorded as events", self.stalls)
 
     def _record(self, state, target, command, x_m, f_n, valve, age_s, fb_new, period_ns, lateness_ns,
                 t_work) -> None:

@@ -607,6 +607,9 @@ def build_report(run_dir: Path) -> Path:
     faults = m.get("faults") or []
     body.append(_table(["#", "fault"], [[i + 1, _fmt(f)] for i, f in enumerate(faults)],
                        row_class=["bad"] * len(faults)) if faults else "<p>No faults.</p>")
+    from controller.report_stalls import section as stalls_section
+
+    body += stalls_section(m.get("ride_through"), run.column, plots_dir, problems, _img, _table)
     body.append("<h2>Events</h2>")
     body.append(_events_html(run.events, run.dt_s))
     body.append("<h2>Figures</h2>")

@@ -100,6 +100,13 @@ def compute_metrics(cfg: TestConfig, tel: np.ndarray, result: LoopResult | None,
                          and (e.get("state") == "ABORT" or e.get("rig_state") == "FAULT")]
     if source is not None and hasattr(source, "metrics"):
         out["rths"] = source.metrics(running)
+    if result is not None and (result.stalls or result.injection):
+        from controller.ridethrough import stall_metrics
+
+        arrays = source.arrays() if source is not None and hasattr(source, "arrays") else None
+        out["ride_through"] = stall_metrics(tel, result.events, dt, substructure=arrays,
+                                            injection=result.injection)
+        out["ride_through"]["stalls_total"] = result.stalls
     return out
 
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from controller.control.law import ControlConfig
 from controller.errors import ConfigError
@@ -120,6 +120,9 @@ class TestConfig:
     compensation: CompensationSection = field(default_factory=CompensationSection)
     safety: SafetySection = field(default_factory=SafetySection)
     output: OutputSection = field(default_factory=OutputSection)
+    faults: tuple[dict, ...] = param(default_factory=tuple,
+                                     doc="controller-side faults to inject ([[faults]] kind = stall, "
+                                         "late_feedback or jitter; see controller.faultinject)")
 
     def validate(self) -> None:
         if self.test.kind == "tracking" and not self.target:
@@ -138,9 +141,18 @@ class TestConfig:
 ENV_OVERRIDES = {"RTHS_RATE_HZ": ("test.rate_hz", float), "RTHS_CLOCK": ("test.clock", str)}
 
 
-def load_test(path: str | Path, overrides: Mapping[str, Any] | None = None) -> TestConfig:
-    """Load a test file with environment and command-line overrides (dotted keys)."""
+def load_test(path: str | Path, overrides: Mapping[str, Any] | None = None,
+              faults: Sequence[str] = ()) -> TestConfig:
+    """Load a test file with environment and command-line overrides (dotted keys).
+
+    ``faults`` (``rths run --fault KIND:k=v,...``) are appended to the file's ``[[faults]]``."""
+    from controller.faultinject import parse_cycle_fault
+
     data = load_toml(path)
+    if faults:
+        extra = [parse_cycle_fault(text).as_table() for text in faults]
+        existing = data.get("faults", [])
+        data["faults"] = [*existing, *extra] if isinstance(existing, list) else existing  # (not a list: refused below)
     merged: dict[str, Any] = {}
     for env, (key, conv) in ENV_OVERRIDES.items():
         if env in os.environ:
@@ -181,6 +193,9 @@ def check_parts(cfg: TestConfig, source: str) -> None:
         from controller.hybrid_source import hybrid_config_from_mapping
 
         hybrid_config_from_mapping(cfg.hybrid, source=source)
+    from controller.faultinject import faults_from_tables
+
+    faults_from_tables(cfg.faults, source)
     for prefix, build in (("control", lambda: DisplacementLaw(cfg.control, dt)),
                           ("compensation", lambda: create(cfg.compensation.name, dt, cfg.compensation.params))):
         try:

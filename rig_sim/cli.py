@@ -50,6 +50,7 @@ def _collect_faults(args: argparse.Namespace):
 
 
 def _node_settings(args: argparse.Namespace, cfg):
+    from rig_sim.config import valve_hold_s
     from rig_sim.node import NodeSettings
 
     safety = cfg.safety
@@ -57,11 +58,12 @@ def _node_settings(args: argparse.Namespace, cfg):
         return NodeSettings(
             clock=args.clock, period_s=1.0 / args.rate,
             watchdog_timeout_s=args.watchdog if args.watchdog is not None else safety.watchdog_timeout_s,
+            valve_hold_s=args.valve_hold if args.valve_hold is not None else valve_hold_s(cfg),
             stroke_limit_m=safety.stroke_limit_m, force_limit_n=safety.force_limit_n,
             min_supply_pressure_pa=safety.min_supply_pressure_pa, wire_bitrate=args.wire_bitrate)
     except ConfigError as err:  # name the option the user typed, not the internal field
         flag = {"watchdog_timeout_s": "--watchdog", "wire_bitrate": "--wire-bitrate",
-                "period_s": "--rate"}.get(err.key or "", err.key)
+                "period_s": "--rate", "valve_hold_s": "--valve-hold"}.get(err.key or "", err.key)
         raise ConfigError(err.message.replace(str(err.key), str(flag)), source="command line",
                           key=flag) from None
 
@@ -80,7 +82,8 @@ def report_summary(report) -> dict:
         "cpu_time_s": report.cpu_time_s, "bus_load": report.bus_load,
         "bus_load_peak_1s": report.bus_load_peak_1s, "bus_load_1s": report.bus_load_1s, "watchdog_silence_s": report.watchdog_silence_s,
         "valve_current_a": report.valve_current_a, "spool_norm": report.spool_norm,
-        "faults_injected": report.faults_injected, "frames": report.link,
+        "faults_injected": report.faults_injected, "valve_holds": report.valve_holds,
+        "tick_gaps": report.tick_gaps, "max_tick_gap": report.max_tick_gap, "frames": report.link,
         "transitions": report.transitions,
     }
 
@@ -225,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="controller rate the rig expects (lockstep step, hydraulics cadence); default 1000")
     p.add_argument("--watchdog", type=float, metavar="S",
                    help="override [safety] watchdog_timeout_s: no valid command this long -> FAULT")
+    p.add_argument("--valve-hold", type=float, metavar="S",
+                   help="override [safety] valve_hold_s: no valid command this long -> valve null, "
+                        "still RUNNING (0 = hold the last command until the watchdog)")
     p.add_argument("--fault", action="append", metavar="KIND[:k=v,...]",
                    help="inject a fault, repeatable. KIND: drop, delay, duplicate, corrupt, "
                         "freeze_counter, stuck_sensor, noisy_sensor, supply_loss; keys: at, duration, "

@@ -79,6 +79,13 @@ class SafetyParams:
 
     watchdog_timeout_s: float = param(0.02, unit="s", gt=0, le=10.0,
                                       doc="no valid command for this long -> valve null, FAULT")
+    valve_hold_s: float | None = param(None, unit="s", ge=0, le=10.0,
+                                       doc="no valid command for this long -> valve null, the rig stays "
+                                           "RUNNING (a CAN output module's output timeout: a held valve "
+                                           "command moves the piston on at its velocity); must exceed the "
+                                           "command period; 0 = hold until the watchdog. Default 0.003 "
+                                           "for kind hydraulic, 0 for kind benchmark (its command is a "
+                                           "position set-point: null there means 'go to 0')")
     stroke_limit_m: float = param(0.09, unit="m", gt=0, le=10.0,
                                   doc="|disp| beyond this -> FAULT (inside the mechanical stroke)")
     force_limit_n: float = param(40.0e3, unit="N", gt=0, le=1e9, doc="|force| beyond this -> FAULT")
@@ -112,6 +119,10 @@ class RigConfig:
 
     def validate(self) -> None:
         cyl = self.cylinder
+        if self.profile.kind == "benchmark" and self.safety.valve_hold_s:
+            raise ConfigError(f"expected valve_hold_s 0 (or left out) for kind 'benchmark': its command is "
+                              f"a position set-point, and a null command would drive the actuator to 0 m; "
+                              f"got {self.safety.valve_hold_s:g}", key="safety.valve_hold_s")
         if self.profile.kind == "hydraulic":
             if not self.safety.stroke_limit_m < cyl.half_stroke_m:
                 raise ConfigError(f"expected stroke_limit_m < cylinder.stroke_m/2 = {cyl.half_stroke_m:g} m "
@@ -126,6 +137,17 @@ class RigConfig:
                 raise ConfigError(f"expected internal_step_s <= {dt_max:.3g} s for these parameters "
                                   f"(limited by {why}), got {self.sim.internal_step_s:g}",
                                   key="sim.internal_step_s")
+
+
+#: Valve hold of a hydraulic rig when its file does not set one: two missed periods at 1 kHz.
+DEFAULT_VALVE_HOLD_S = 0.003
+
+
+def valve_hold_s(config: RigConfig) -> float:
+    """The rig's valve hold time (``[safety] valve_hold_s``, or the profile's default; 0 = off)."""
+    if config.safety.valve_hold_s is not None:
+        return config.safety.valve_hold_s
+    return DEFAULT_VALVE_HOLD_S if config.profile.kind == "hydraulic" else 0.0
 
 
 def max_internal_step_s(config: RigConfig) -> tuple[float, str]:

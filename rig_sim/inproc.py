@@ -13,11 +13,14 @@ command sent is answered before ``send`` returns: the rig node advances exactly 
 and replies, as ``rig-sim run --clock lockstep`` does over a real bus.
 
 Extra options: ``rate_hz`` (the controller rate; default 1000), ``seed`` (noise), ``faults`` (a list of
-``KIND:k=v`` strings as for ``rig-sim run --fault``, or one string with ``;`` between them).
+``KIND:k=v`` strings as for ``rig-sim run --fault``, or one string with ``;`` between them),
+``watchdog_s`` and ``valve_hold_s`` (override the rig file's ``[safety]`` values; ``valve_hold_s=0``
+holds the last command until the watchdog).
 
 Every rig timer runs on rig time here (one controller period per command): a ``delay:delay=0.005``
 fault holds a feedback back for five commands at 1 kHz, whatever the wall clock does. There is no
-wall-clock watchdog: the controller and the rig live and die together in one process. ``recv`` never
+wall-clock watchdog: the controller and the rig live and die together in one process; the rig-time
+watchdog and valve hold act on the gaps of the command's tick (a controller stall). ``recv`` never
 waits: nothing can arrive that was not already answered by the last ``send``.
 """
 from __future__ import annotations
@@ -53,7 +56,8 @@ class RigSimBus(can.BusABC):
     """The controller's side of an in-process simulated rig."""
 
     def __init__(self, channel: Any = "default", rate_hz: float = 1000.0, seed: int | None = None,
-                 faults: Any = None, watchdog_s: float | None = None, **kwargs: Any):
+                 faults: Any = None, watchdog_s: float | None = None, valve_hold_s: float | None = None,
+                 **kwargs: Any):
         from rig_sim import config as rigcfg
         from rig_sim.faults import FaultPlan, parse_fault
         from rig_sim.node import NodeSettings, RigNode
@@ -76,7 +80,9 @@ class RigSimBus(can.BusABC):
         self._from_rig: deque = deque()
         s = cfg.safety
         settings = NodeSettings(clock="lockstep", period_s=1.0 / rate_hz,
-                                watchdog_timeout_s=watchdog_s or s.watchdog_timeout_s,
+                                watchdog_timeout_s=float(watchdog_s or s.watchdog_timeout_s),
+                                valve_hold_s=(rigcfg.valve_hold_s(cfg) if valve_hold_s is None
+                                              else float(valve_hold_s)),
                                 lockstep_timeout_s=math.inf,
                                 stroke_limit_m=s.stroke_limit_m, force_limit_n=s.force_limit_n,
                                 min_supply_pressure_pa=s.min_supply_pressure_pa)

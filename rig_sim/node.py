@@ -13,10 +13,18 @@ What a real servo controller does, as seen from the CAN side:
 * latches a FAULT (valve null) on: watchdog (no valid command for ``watchdog_timeout_s`` while ARMED or
   RUNNING), stroke limit, force limit, supply-pressure loss, a burst of corrupted command frames, an
   internal error; only ``RESET_FAULTS`` clears it (to OFF), then ``ARM`` again;
+* valve hold (``valve_hold_s``, off by default here, 3 ms in the shipped rig file): no valid command
+  for that long while RUNNING -> valve to null, the rig stays RUNNING and takes the next command (a CAN
+  analog output module's output timeout). A stalled controller then leaves the piston where it was,
+  instead of moving it on at the held command's velocity; the watchdog FAULT comes later;
 * clocks: *realtime* integrates the physics against the wall clock (command held between frames);
-  *lockstep* advances exactly one controller period per valid command, so a run is deterministic. In
-  lockstep every rig-side timer (fault delays, status and hydraulics cadence, bus-load windows) runs on
-  rig time, never on the wall clock; only the lockstep watchdog is a wall-clock timeout.
+  *lockstep* advances one controller period per valid command, so a run is deterministic: the
+  command's ``cycle_count`` is the controller's clock tick, and a command whose tick is more than one
+  ahead of the previous one (the controller missed deadlines: a stall) advances that many periods,
+  with the valve hold and the watchdog acting inside the gap in rig time. A repeated or smaller tick
+  (idle heartbeats repeat theirs, a new session starts at 0) counts as one period. In lockstep every
+  rig-side timer (fault delays, status and hydraulics cadence, bus-load windows) runs on rig time; the
+  wall-clock ``lockstep_timeout_s`` is a second watchdog for a controller that vanished.
 
 The plant is any object with ``reset()``, ``advance(valve_v, duration_s)``, ``sample()``,
 ``set_supply_pressure_pa(p)`` and ``dt_s`` (internal step) (see :mod:`rig_sim.plant`).
@@ -79,6 +87,8 @@ class NodeSettings:
     min_supply_pressure_pa: float = 15e6
     wire_bitrate: int | None = None         # emulate CAN wire time at this bitrate (None: off)
     max_catch_up_s: float = 0.2             # realtime: a longer stall is skipped, not integrated
+    #                                         (lockstep: the longest tick gap integrated)
+    valve_hold_s: float = 0.0               # no valid command this long while RUNNING -> valve null (0: off)
     command_error_budget: float = 10.0      # leaky bucket: +1 per bad command frame, -0.1 per good
 
     def __post_init__(self) -> None:
@@ -100,6 +110,8 @@ class NodeSettings:
              "in 1000..10000000 bit/s", self.wire_bitrate)
         need(self.max_catch_up_s > 0, "max_catch_up_s", "> 0 s", self.max_catch_up_s)
         need(self.command_error_budget >= 0, "command_error_budget", ">= 0", self.command_error_budget)
+        need(self.valve_hold_s == 0 or self.period_s < self.valve_hold_s <= 10.0, "valve_hold_s",
+             f"0 (off) or in ({self.period_s:g}, 10] s (longer than one command period)", self.valve_hold_s)
 
 
 @dataclass
@@ -115,7 +127,9 @@ class NodeReport:
     a whole one-second window (both ``None`` without ``wire_bitrate``); ``bus_load_1s`` the load of
     each whole window (the last hour at most). ``watchdog_silence_s`` is the
     command silence the watchdog measured when it tripped. ``valve_current_a`` / ``spool_norm`` are the
-    valve's state at exit (0 at null).
+    valve's state at exit (0 at null). ``valve_holds`` counts the times the valve hold nulled a held
+    command; ``tick_gaps`` the lockstep commands that advanced more than one period, ``max_tick_gap``
+    the largest such gap in periods.
     """
 
     state: str = "OFF"
@@ -139,6 +153,9 @@ class NodeReport:
     valve_current_a: float = 0.0
     spool_norm: float = 0.0
     faults_injected: dict[str, int] = field(default_factory=dict)
+    valve_holds: int = 0
+    tick_gaps: int = 0
+    max_tick_gap: int = 0
     link: dict[str, Any] = field(default_factory=dict)
     transitions: list[tuple[float, str, str]] = field(default_factory=list)
 
@@ -185,6 +202,10 @@ class RigNode:
         self._t0_ns = clock_ns()       # rig time 0 on the wall clock (moves forward over a clipped stall)
         self._wall0_ns = self._t0_ns   # when the node started (does not move)
         self._last_cmd_ns: int | None = None  # wall clock of the last valid command (or of ARM)
+        self._last_tick: int | None = None    # lockstep: cycle_count of the last valid command
+        self._hold_ns = int(round(settings.valve_hold_s * _NS))
+        self._watchdog_ns = int(round(settings.watchdog_timeout_s * _NS))
+        self._max_gap = max(1, int(settings.max_catch_up_s / settings.period_s))
         self._next_status_ns = 0
         self._next_hyd_ns = 0
         self._status_dirty = True
@@ -331,7 +352,67 @@ class RigNode:
             self.report.catch_up_clipped += 1
             self._t0_ns += int((behind - self.s.max_catch_up_s) * 1e9)
             behind = self.s.max_catch_up_s
-        self._advance(math.floor(behind / dt_int) * dt_int)
+        duration = math.floor(behind / dt_int) * dt_int
+        hold_at = self._hold_due_s()
+        if hold_at is not None and hold_at < self.sim_time_s + duration:
+            # the valve hold ends inside this interval: held command up to it, null after
+            first = max(0.0, math.floor((hold_at - self.sim_time_s) / dt_int) * dt_int)
+            self._advance(first)
+            self._null_held_valve()
+            duration -= first
+        self._advance(duration)
+
+    def _hold_due_s(self) -> float | None:
+        """Real time: the rig time at which the valve hold nulls the held command (None: not pending)."""
+        if not self._hold_ns or self.state != RUNNING or self.valve_v == 0.0 or self._last_cmd_ns is None:
+            return None
+        return (self._last_cmd_ns + self._hold_ns - self._t0_ns) * 1e-9
+
+    def _null_held_valve(self) -> None:
+        """No command for ``valve_hold_s``: valve to null, still RUNNING (the next command drives it)."""
+        if self.valve_v != 0.0:
+            self.valve_v = 0.0
+            self.report.valve_holds += 1
+
+    def _tick_gap(self, tick: int) -> int:
+        """Lockstep: controller periods since the last valid command, from its ``cycle_count``.
+
+        One, unless the tick moved on by more (the controller missed deadlines); a repeated tick (idle
+        heartbeat) or one behind (modulo 2**32: a new session) is one period; the gap is clipped at
+        ``max_catch_up_s`` (a bogus counter must not make the rig integrate for hours)."""
+        last, self._last_tick = self._last_tick, tick
+        if last is None:
+            return 1
+        gap = (tick - last) & 0xFFFFFFFF
+        if gap == 0 or gap >= 1 << 31:
+            return 1
+        if gap > self._max_gap:
+            self.report.catch_up_clipped += 1
+            gap = self._max_gap
+        return gap
+
+    def _advance_gap(self, gap: int) -> None:
+        """Lockstep: ``gap`` (> 1) periods since the last command, with the valve hold and the
+        watchdog acting at their instants of rig time inside the gap."""
+        self.report.tick_gaps += 1
+        self.report.max_tick_gap = max(self.report.max_tick_gap, gap)
+        start = self._rig_ns
+        end = start + gap * self._period_ns
+        while self._rig_ns < end:  # one piece per event (a FAULT has none left: the rest at null)
+            hold_at = start + self._hold_ns if (self._hold_ns and self.state == RUNNING
+                                                and self.valve_v != 0.0) else None
+            trip_at = start + self._watchdog_ns if self.state in (ARMED, RUNNING) else None
+            stop = end
+            for t in (hold_at, trip_at):  # strictly inside: a silence equal to a timeout is within it
+                if t is not None and self._rig_ns < t < stop:
+                    stop = t
+            self._rig_ns, duration_ns = stop, stop - self._rig_ns
+            self._advance(duration_ns / _NS)
+            if stop == hold_at:
+                self._null_held_valve()
+            if stop == trip_at and stop < end:
+                self.report.watchdog_silence_s = self._watchdog_ns / _NS
+                self._fault(F_WATCHDOG)
 
     def _supply_fault_injection(self) -> None:
         if not self._supply_lost and self.faults.sensor(self.sim_time_s, "supply_loss"):
@@ -373,8 +454,12 @@ class RigNode:
         self._cmd_count += 1
         self.report.commands_valid += 1
         if self._lockstep:
-            self._rig_ns += self._period_ns
-            self._advance(self.s.period_s)  # the physics between the previous command and this one
+            gap = self._tick_gap(int(values["cycle_count"]))
+            if gap == 1:
+                self._rig_ns += self._period_ns
+                self._advance(self.s.period_s)  # the physics between the previous command and this one
+            else:  # the controller missed gap - 1 deadlines: the rig ran on without commands
+                self._advance_gap(gap)
             self._flush()  # frames held back in rig time (delay faults) that are due by now
         self._send_feedback(counter)
         if self._cmd_count % self.s.hydraulics_every == 0:

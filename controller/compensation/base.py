@@ -54,11 +54,15 @@ class Compensator(ABC):
     Params: ClassVar[type] = NoParams
     #: The fixed diagnostic keys, in order (one telemetry column each).
     DIAGNOSTIC_KEYS: ClassVar[tuple[str, ...]] = ("delta_u_m", "healthy")
-    #: True: in real time, a cycle without a new feedback frame passes ``measured_m = NaN`` (the
-    #: measurement of this sample is missing) instead of repeating the last value. For compensators
-    #: that identify from the timing of the residual (OSI): a repeated sample is a one-sample lag
-    #: jump they would learn from. False (default): they get the last measured value.
+    #: True: in real time (or with injected late feedback), a cycle without a new feedback frame
+    #: passes ``measured_m = NaN`` (the measurement of this sample is missing) instead of repeating
+    #: the last value, once more than :attr:`STALE_CYCLES_PASSED` such cycles came in a row. For
+    #: compensators that identify from the timing of the residual (OSI): a run of repeated samples is
+    #: a feedback outage they would learn a false lag from. False (default): they always get the last
+    #: measured value.
     STALE_MEASUREMENT_IS_MISSING: ClassVar[bool] = False
+    #: Repeated samples in a row that are still passed as they are (see above).
+    STALE_CYCLES_PASSED: ClassVar[int] = 0
 
     def __init__(self, dt_s: float, **params: Any) -> None:
         if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) or not math.isfinite(dt_s) \

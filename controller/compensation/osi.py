@@ -153,9 +153,14 @@ class OnlineSystemIdentification(Compensator):
 
     name = "osi"
     Params = OsiParams
-    # a stale (repeated) measurement in real time is a one-sample jump of the lag in e(n): treat it as
-    # missing (e held, no identification from windows that contain it)
+    # A run of stale (repeated) measurements is a feedback outage: e would ramp with the target and
+    # teach a false lag, so it is missing (e held, no identification from windows that contain it).
+    # One or two repeated samples are passed as they are: feedback one or two cycles late is a lag
+    # the loop really has (the displacement law acts on the same sample), identified like the rest
+    # of it. Treating them as missing too paused identification for a whole window each; with 30 %
+    # of cycles late by 1-2 (a busy VM) OSI made no update at all (docs/osi.md).
     STALE_MEASUREMENT_IS_MISSING = True
+    STALE_CYCLES_PASSED = 2
     DIAGNOSTIC_KEYS = ("delta_u_m", "healthy", "gain", "theta_norm", "cov_trace", "est_delay_s",
                        "rms_e_m", "rms_e_uncomp_m", "updates", "gated", "fallbacks", "nan_inputs")
 
@@ -182,10 +187,6 @@ class OnlineSystemIdentification(Compensator):
         self._floor2 = (p.norm_floor_m / self._A) ** 2
         # ring buffer of rows [-du/A, v*K*dt/A, e/A], doubled so every window is one strided view
         self._L = self._D + self._nu * self._K + 1
-        # stale feedback as missing only while the identification pause it causes (one window,
-        # D + n_u*K + 1 sub-steps) is short: at K 16 (113 sub-steps) 1-2 % stale cycles would stop
-        # identification altogether (seen in a real-time compare); at K 2 / D 15 it is 28
-        self.STALE_MEASUREMENT_IS_MISSING = self._L <= 40
         self._hist = np.zeros((2 * self._L, 3))
         self._theta_prev = np.zeros((self._nu, 3))
         self._theta = np.zeros((self._nu, 3))

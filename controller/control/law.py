@@ -205,6 +205,12 @@ class DisplacementLaw:
         self._dp_gain = 1.0
         self.valve_v = 0.0
 
+    def interrupted(self) -> None:
+        """The next measurement is the first after a gap (a stall): the adaptive part restarts its
+        reference model from it (:meth:`MCS.interrupted`); the PID has no model to restart."""
+        if self.mcs is not None:
+            self.mcs.interrupted()
+
     def step(self, command_m: float, measured_m: float, force_n: float = 0.0) -> float:
         """One period: return the saturated valve command [V].
 

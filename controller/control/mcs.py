@@ -182,6 +182,14 @@ class MCS:
         self._vel = 0.0
         self._primed = False
 
+    def interrupted(self) -> None:
+        """The next measurement is the first after a gap (the loop missed deadlines; the rig held,
+        then nulled, its valve): the reference model restarts from it, at rest, as after
+        :meth:`reset`, and the adapted gains stay. Without this the model, which went on from where
+        the plant was before the gap, would show the gap as an output error and the adaptation would
+        act on it (MCS's y_e is a model-following error, not a plant property)."""
+        self._primed = False
+
     def step(self, demand_v: float, measured_v: float, hold_sign: int = 0) -> float:
         """One period: return the additional valve command ``K x + K_R r`` [V].
 
