@@ -189,11 +189,12 @@ def test_stuck_sensor_trips_the_force_limit(hub_port, tmp_path):
     assert_valve_null(rig)
 
 
-def test_osi_sees_a_cycle_without_new_feedback_as_a_missing_measurement(hub_port, tmp_path):
+def test_osi_sees_a_run_of_cycles_without_new_feedback_as_missing_measurements(hub_port, tmp_path):
     """In real time a cycle without a new RIG_Feedback frame repeats the last measurement for the
-    law and the safety checks, but OSI (STALE_MEASUREMENT_IS_MISSING) gets NaN for it: a repeated
-    sample is a one-sample lag jump it must not identify from. Its nan_inputs counter then equals
-    the RUNNING cycles without new feedback."""
+    law and the safety checks; OSI (STALE_MEASUREMENT_IS_MISSING) gets it too for the first two such
+    cycles in a row (feedback 1-2 cycles late is a lag the loop has) and NaN from the third on (a
+    feedback outage it must not identify from). Its nan_inputs counter then equals the RUNNING
+    cycles without new feedback beyond the second of each run."""
     run = two_process_run(tmp_path, rig_args=_fault_args("drop:at=1.5,duration=0.005", "drop:at=2.5,duration=0.005"),
                           ctl_args=RELAXED + ("--set", "compensation.params.k_lag=2", "--set",
                                               "compensation.params.id_delay=15"),
@@ -203,9 +204,11 @@ def test_osi_sees_a_cycle_without_new_feedback_as_a_missing_measurement(hub_port
     assert m["final_state"] == "DONE", (m.get("abort_detail"), run.ctl_stderr[-2000:])
     tel = run.telemetry()
     running = tel["state"] == tel["state"][len(tel) // 2]
-    stale = int(np.sum(running & (tel["feedback_new"] == 0)))
-    assert stale >= 8  # two 5 ms bursts at least, plus whatever the machine added
-    assert int(tel["comp_nan_inputs"][running][-1]) == stale
+    stale = running & (tel["feedback_new"] == 0)
+    assert int(stale.sum()) >= 8  # two 5 ms bursts at least, plus whatever the machine added
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, stale.astype(int), 0])).reshape(-1, 2), axis=1).ravel()
+    assert runs.max() >= 5
+    assert int(tel["comp_nan_inputs"][running][-1]) == int(np.sum(np.maximum(runs - 2, 0)))
 
 
 @pytest.mark.parametrize("echo_wait_s", [0.0, pytest.param(0.00045, marks=pytest.mark.xfail(
