@@ -49,6 +49,8 @@ def _row(label: str, m: dict) -> str:
             f"J4 {r.get('J4_pct', float('nan')):7.3f} %  "
             + (f"peak err {peak * 1e3:6.3f} mm  recovery {rec * 1e3 if rec is not None else float('nan'):6.1f} ms"
                if peak is not None else "")
+            + (f"  floors peak err {max(s['floor_peak_error_m']) * 1e3:.3f} mm "
+               f"(before {max(s['floor_peak_error_before_m']) * 1e3:.3f})" if s.get("floor_peak_error_m") else "")
             + (f"  no new feedback {lf:.1%}" if lf else "")
             + (f"  ({m.get('abort_reason')}: {m.get('abort_detail')})" if m.get("abort_reason") else ""))
 
