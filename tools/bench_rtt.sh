@@ -28,6 +28,7 @@ print(f"| {sys.argv[1]} | {r['sent']} | {r['lost']} | {t['p50']:.0f} | {t['p90']
 PY
   sleep 2
 }
+"$py" "$(dirname "$0")/machine_speed.py" --repeat 1 | sed -n 1p   # which machine (issue 11, item 8)
 echo "| bus | frames | lost | p50 µs | p90 µs | p99 µs | max µs | load average after |"
 echo "|---|---|---|---|---|---|---|---|"
 for i in $(seq "$repeat"); do
