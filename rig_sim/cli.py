@@ -83,6 +83,7 @@ def report_summary(report) -> dict:
         "bus_load_peak_1s": report.bus_load_peak_1s, "bus_load_1s": report.bus_load_1s, "watchdog_silence_s": report.watchdog_silence_s,
         "valve_current_a": report.valve_current_a, "spool_norm": report.spool_norm,
         "faults_injected": report.faults_injected, "valve_holds": report.valve_holds,
+        "valve_holds_waived": report.valve_holds_waived,
         "tick_gaps": report.tick_gaps, "max_tick_gap": report.max_tick_gap, "frames": report.link,
         "transitions": report.transitions,
     }

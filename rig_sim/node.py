@@ -128,7 +128,8 @@ class NodeReport:
     each whole window (the last hour at most). ``watchdog_silence_s`` is the
     command silence the watchdog measured when it tripped. ``valve_current_a`` / ``spool_norm`` are the
     valve's state at exit (0 at null). ``valve_holds`` counts the times the valve hold nulled a held
-    command; ``tick_gaps`` the lockstep commands that advanced more than one period, ``max_tick_gap``
+    command, ``valve_holds_waived`` (real time) the silences it let pass because the next command's
+    tick showed a late delivery, not a controller stall; ``tick_gaps`` the lockstep commands that advanced more than one period, ``max_tick_gap``
     the largest such gap in periods.
     """
 
@@ -154,6 +155,7 @@ class NodeReport:
     spool_norm: float = 0.0
     faults_injected: dict[str, int] = field(default_factory=dict)
     valve_holds: int = 0
+    valve_holds_waived: int = 0
     tick_gaps: int = 0
     max_tick_gap: int = 0
     link: dict[str, Any] = field(default_factory=dict)
@@ -202,7 +204,8 @@ class RigNode:
         self._t0_ns = clock_ns()       # rig time 0 on the wall clock (moves forward over a clipped stall)
         self._wall0_ns = self._t0_ns   # when the node started (does not move)
         self._last_cmd_ns: int | None = None  # wall clock of the last valid command (or of ARM)
-        self._last_tick: int | None = None    # lockstep: cycle_count of the last valid command
+        self._last_tick: int | None = None    # cycle_count of the last valid command
+        self._hold_waiting = False             # real time: integration stopped at the valve hold instant
         self._hold_ns = int(round(settings.valve_hold_s * _NS))
         self._watchdog_ns = int(round(settings.watchdog_timeout_s * _NS))
         self._max_gap = max(1, int(settings.max_catch_up_s / settings.period_s))
@@ -309,6 +312,8 @@ class RigNode:
             due.append(self._on_wire[0][0])
         if self.state in (ARMED, RUNNING) and self._last_cmd_ns is not None:
             due.append(self._last_cmd_ns + int(self.s.watchdog_timeout_s * _NS) + 1)
+            if self._hold_waiting:  # the valve hold's verdict by deadline
+                due.append(self._last_cmd_ns + self._hyd_period_ns)
         return min(due)
 
     def _silent_hydraulics_due_ns(self) -> int | None:
@@ -340,12 +345,20 @@ class RigNode:
         self._supply_fault_injection()
         self._limits()
 
-    def _advance_realtime(self, now_ns: int) -> None:
+    def _advance_realtime(self, now_ns: int, hold_verdict: bool | None = None) -> None:
+        """Integrate up to the wall clock ``now_ns`` (command held between frames).
+
+        Valve hold: the integration stops at the hold instant until it is known whether the silence
+        was the controller's (the next command's tick jumped: it missed deadlines) or only a late
+        delivery (consecutive ticks: a loaded bus or hub, or this process itself descheduled, both of
+        which a real rig on a real bus does not have); ``hold_verdict`` is that answer. No command
+        by the time the plant is next observed (the silent-hydraulics period) counts as a stall.
+        Nobody sees the plant in between, so deciding late changes no frame already sent."""
         dt_int = self.plant.dt_s
         behind = (now_ns - self._t0_ns) * 1e-9 - self.sim_time_s
         if behind < dt_int:
             return
-        if behind > self.report.max_lag_s:
+        if behind > self.report.max_lag_s and not self._hold_waiting:
             self.report.max_lag_s = behind
             self.report.max_lag_at_s = self.sim_time_s
         if behind > self.s.max_catch_up_s:  # stalled (e.g. SIGSTOP): jump, do not spiral
@@ -354,12 +367,23 @@ class RigNode:
             behind = self.s.max_catch_up_s
         duration = math.floor(behind / dt_int) * dt_int
         hold_at = self._hold_due_s()
-        if hold_at is not None and hold_at < self.sim_time_s + duration:
-            # the valve hold ends inside this interval: held command up to it, null after
+        if hold_at is None:
+            self._hold_waiting = False
+        elif hold_at < self.sim_time_s + duration:
+            # the valve hold ends inside this interval: held command up to it, then the verdict
             first = max(0.0, math.floor((hold_at - self.sim_time_s) / dt_int) * dt_int)
             self._advance(first)
-            self._null_held_valve()
             duration -= first
+            if hold_verdict is None:
+                if now_ns < self._last_cmd_ns + self._hyd_period_ns:
+                    self._hold_waiting = True
+                    return
+                hold_verdict = True
+            self._hold_waiting = False
+            if hold_verdict:
+                self._null_held_valve()
+            else:
+                self.report.valve_holds_waived += 1
         self._advance(duration)
 
     def _hold_due_s(self) -> float | None:
@@ -375,18 +399,18 @@ class RigNode:
             self.report.valve_holds += 1
 
     def _tick_gap(self, tick: int) -> int:
-        """Lockstep: controller periods since the last valid command, from its ``cycle_count``.
+        """Controller periods since the last valid command, from its ``cycle_count``.
 
         One, unless the tick moved on by more (the controller missed deadlines); a repeated tick (idle
-        heartbeat) or one behind (modulo 2**32: a new session) is one period; the gap is clipped at
-        ``max_catch_up_s`` (a bogus counter must not make the rig integrate for hours)."""
+        heartbeat) or one behind (modulo 2**32: a new session) is one period; in lockstep the gap is
+        clipped at ``max_catch_up_s`` (a bogus counter must not make the rig integrate for hours)."""
         last, self._last_tick = self._last_tick, tick
         if last is None:
             return 1
         gap = (tick - last) & 0xFFFFFFFF
         if gap == 0 or gap >= 1 << 31:
             return 1
-        if gap > self._max_gap:
+        if gap > self._max_gap and self._lockstep:
             self.report.catch_up_clipped += 1
             gap = self._max_gap
         return gap
@@ -450,11 +474,13 @@ class RigNode:
             self._control(int(rx.values["control_request"]), now_ns)
 
     def _command(self, values: dict[str, float], counter: int, now_ns: int) -> None:
+        gap = self._tick_gap(int(values["cycle_count"]))
+        if self._hold_waiting:  # real time: the valve hold waited for this tick (see _advance_realtime)
+            self._advance_realtime(now_ns, hold_verdict=gap > 1)
         self._last_cmd_ns = now_ns
         self._cmd_count += 1
         self.report.commands_valid += 1
         if self._lockstep:
-            gap = self._tick_gap(int(values["cycle_count"]))
             if gap == 1:
                 self._rig_ns += self._period_ns
                 self._advance(self.s.period_s)  # the physics between the previous command and this one

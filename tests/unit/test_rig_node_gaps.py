@@ -142,3 +142,31 @@ def test_rig_file_valve_hold_defaults_by_profile_and_is_refused_for_the_benchmar
     with pytest.raises(ConfigError) as err:
         from_mapping(RigConfig, bench, source="bench.toml")
     assert err.value.key == "safety.valve_hold_s" and "position set-point" in str(err.value)
+
+
+def _realtime_running(**settings):
+    plant = TimedPlant()
+    h = Harness(plant=plant, valve_hold_s=0.003, watchdog_timeout_s=0.02, **settings)
+    h.control(rn.REQ_ARM)
+    h.control(rn.REQ_RUN)
+    h.stream(0.01, volts=2.0)            # one command per ms; the last one 1 ms ago
+    plant.steps.clear()
+    return h, plant
+
+
+@pytest.mark.parametrize("jump, nulled", [(5, True), (0, False)])
+def test_realtime_valve_hold_waits_for_the_tick_to_tell_a_stall_from_a_late_delivery(jump, nulled):
+    """Silent 6 ms, then a command: if its tick jumped, the controller stalled (valve null from 3 ms
+    after the last command); if not, the commands were only delivered late (bus, hub, or this
+    process descheduled) and the valve stayed on the last command, as on a real bus."""
+    h, plant = _realtime_running()
+    h.idle(0.005)
+    assert h.node._hold_waiting       # integrated up to the hold instant, no further
+    assert sum(d for _, d in plant.steps) == pytest.approx(0.002, abs=1.01e-4)
+    h.k += jump
+    h.command(2.0)
+    held = sum(d for v, d in plant.steps if v != 0.0)
+    assert held == pytest.approx(0.002 if nulled else 0.005, abs=1.01e-4)  # (1 ms before the clear)
+    assert (h.node.report.valve_holds, h.node.report.valve_holds_waived) == ((1, 0) if nulled else (0, 1))
+    assert h.node.state == rn.RUNNING and h.node.valve_v == pytest.approx(2.0, abs=1e-3)
+    assert h.node.report.max_lag_s < 0.0012  # the wait is not the rig falling behind
