@@ -77,8 +77,10 @@ class BenchmarkParams:
 class SafetyParams:
     """``[safety]``: limits enforced by the rig node (the node reads them; the plant does not)."""
 
-    watchdog_timeout_s: float = param(0.02, unit="s", gt=0, le=10.0,
-                                      doc="no valid command for this long -> valve null, FAULT")
+    watchdog_timeout_s: float = param(0.1, unit="s", gt=0, le=10.0,
+                                      doc="no valid command for this long -> valve null, FAULT (the "
+                                          "valve is already at null after valve_hold_s; this is when "
+                                          "the rig gives up on the controller)")
     valve_hold_s: float | None = param(None, unit="s", ge=0, le=10.0,
                                        doc="no valid command for this long -> valve null, the rig stays "
                                            "RUNNING (a CAN output module's output timeout: a held valve "

@@ -48,16 +48,9 @@ def isolate(cmd: list[str]) -> list[str]:
 
 
 def calibration() -> str:
-    try:
-        from controller.machine import calibrate, format_calibration  # type: ignore[attr-defined]
+    from controller.machine import calibrate, calibration_line
 
-        return format_calibration(calibrate())
-    except ImportError:
-        t = time.perf_counter()
-        s = 0
-        for i in range(10_000_000):
-            s += i
-        return f"calibration: 10 M-step pure-Python loop {time.perf_counter() - t:.2f} s"
+    return calibration_line(calibrate())
 
 
 def start_load(duration_s: float) -> subprocess.Popen | None:

@@ -3,7 +3,6 @@ and run-folder integrity (issue 4)."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import time
@@ -14,6 +13,7 @@ import pytest
 
 from controller.safety import STATE_CODE
 from controller.telemetry import read_events, read_telemetry
+from controller.testdef import SafetySection
 from tests.conftest import REPO, program, start, wait_ready
 
 pytestmark = pytest.mark.integration
@@ -21,7 +21,8 @@ pytestmark = pytest.mark.integration
 SINE = REPO / "tests" / "files" / "sine_1hz_10mm.toml"
 # The default feedback timeout (4 cycles: a killed rig is caught within 5) is meant for a dedicated
 # PC. On a shared test machine the hub or the rig process can be descheduled for several ms, so tests
-# that are not about that detector relax it; test_rig_killed_mid_run uses the default.
+# that are not about that detector relax it (so does the README's example file, SINE);
+# test_rig_killed_mid_run sets the default back.
 RELAXED = ("--set", "safety.feedback_timeout_cycles=50")
 
 
@@ -78,7 +79,9 @@ def test_pid_shows_rig_lag_and_mcs_lowers_error(hub_port, tmp_path):
 
 def test_rig_killed_mid_run_aborts_within_5_cycles(hub_port, tmp_path):
     rig = _rig()
-    ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--json", "--no-report")
+    default = str(SafetySection().feedback_timeout_cycles)
+    ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--json", "--no-report",
+                "--set", f"safety.feedback_timeout_cycles={default}")
     try:
         time.sleep(4.0)  # well inside RUNNING (0.5 s ramp-in, 8 s sine)
         rig.kill()

@@ -7,7 +7,7 @@ long form (``--long``): 20 trials cycling through all six actions. Moments are d
 random source (``RTHS_RELIABILITY_SEED``, default 7), so a failing trial can be replayed.
 
 The controller's stall detectors are relaxed (50 cycles, 0.5 s) and a run that a stall stopped before
-the signal is run again; the rig keeps its default 20 ms watchdog, the subject of the controller
+the signal is run again; the rig keeps its default watchdog, the subject of the controller
 trials. Any abort reason is an acceptable way to the end state.
 """
 from __future__ import annotations
@@ -21,6 +21,8 @@ import time
 import numpy as np
 import pytest
 
+from rig_sim.config import default_rig_config
+
 from tests.reliability.conftest import (RELAXED, assert_folder_intact, assert_valve_null, environmental_abort,
                                        two_process_run)
 
@@ -30,7 +32,7 @@ ACTIONS = (("controller", "kill"), ("rig", "kill"), ("controller", "stop"), ("ri
            ("controller", "term"), ("rig", "term"))
 CI_TRIALS, LONG_TRIALS = 4, 20
 SEED = int(os.environ.get("RTHS_RELIABILITY_SEED", "7"))
-WATCHDOG_S = 0.020  # rig-sim default
+WATCHDOG_S = default_rig_config().safety.watchdog_timeout_s  # rig-sim default
 # RUNNING lasts ~4.5 s after ~0.4 s of arming and ramp; draw moments over the whole test and a bit after
 MOMENT_RANGE_S = (0.2, 5.5)
 
@@ -64,11 +66,11 @@ def test_kill_or_stop_leaves_a_safe_rig_and_a_readable_folder(hub_port, tmp_path
             time.sleep(pause_s)
             target.send_signal(signal.SIGCONT)
 
-    # after the controller ended, the rig keeps running for 0.5 s (>> its 20 ms watchdog) before it
+    # after the controller ended, the rig keeps running for 0.5 s (>> its 100 ms watchdog) before it
     # is told to stop: its report then shows what it did on its own
     # the controller's stall detectors relaxed and a run the machine spoiled before the moment run again:
     # with the defaults (4 cycles) 19 of 20 trials here had already aborted on a stall when the signal
-    # came, testing the end of an abort instead of a kill mid-test. The rig keeps its 20 ms watchdog.
+    # came, testing the end of an abort instead of a kill mid-test. The rig keeps its default watchdog.
     run = two_process_run(tmp_path, ctl_args=RELAXED, during=act, settle_s=0.5, timeout_s=90,
                           retry_if=lambda r: environmental_abort(r, moment_s))
     label = f"trial {i}: {what} {who} at {moment_s:.2f} s (pause {pause_s:.2f} s), seed {SEED}"
