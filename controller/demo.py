@@ -6,8 +6,8 @@ and with the online-system-identification compensator (Nguyen & Dorka) — one r
 one comparison report (phase plane as seed Fig. 6, floors and coupling force against the reference
 solution as seed Fig. 7) and the headline J1..J9 of both cases.
 
-The rig process is always terminated (in a ``finally``); the loopback hub leaves by itself when its
-last client has gone. With ``--interface rigsim`` no process is started: the rig runs in-process on
+The rig process is always terminated (in a ``finally``); with ``-i hub`` the loopback hub leaves by
+itself when its last client has gone. With ``--interface rigsim`` no process is started: the rig runs in-process on
 the lockstep clock (fast; used by the tests).
 """
 from __future__ import annotations
