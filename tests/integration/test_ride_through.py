@@ -169,3 +169,20 @@ def test_osi_gets_two_repeated_samples_as_they_are_and_longer_runs_as_missing(mo
     runs = np.diff(np.flatnonzero(np.diff(np.r_[0, stale, 0])).reshape(-1, 2), axis=1).ravel()
     assert runs.max() >= 4 and (runs <= 2).sum() > 10  # both kinds happened
     assert int(tel["comp_nan_inputs"][running][-1]) == int(np.sum(np.maximum(runs - 2, 0)))
+
+
+def test_jitter_is_what_the_timing_telemetry_and_the_late_indication_see(monkeypatch, tmp_path):
+    """Lockstep jitter: the lateness is recorded (not waited for); beyond half a period it is a late
+    cycle for the safety checks, beyond a period a stall whose deadlines the tick carries."""
+    monkeypatch.setitem(SHORT, "hybrid.duration_s", 1.0)
+    m = run_case(OSI, "pid", ["jitter:max_s=0.003,fraction=0.05,seed=1"], tmp_path / "run")
+    assert m["final_state"] == "DONE"
+    tel = read_telemetry(tmp_path / "run")
+    late_us = tel["lateness_us"][tel["state"] == RUNNING]
+    assert 0.03 < np.mean(late_us > 0) < 0.07 and late_us.max() <= 3000.0
+    assert m["timing"]["missed_cycles"] == int(np.sum(late_us > 500.0))  # late_fraction 0.5
+    assert m["indications"]["late_cycle"] > 0
+    skipped = int(np.sum(late_us // 1000.0))
+    assert m["ride_through"]["missed_cycles"] == skipped > 0
+    jumps = np.diff(_command_ticks(tmp_path / "run"))
+    assert int(np.sum(jumps[jumps > 1] - 1)) == skipped
