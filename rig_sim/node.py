@@ -48,13 +48,14 @@ from controller.errors import ConfigError
 from controller.link import codec
 from controller.link.wire import frame_bits
 from rig_sim.faults import FaultPlan
+from rig_sim.gaps import GapHandling
+from rig_sim.states import (ARMED, F_COMMAND_E2E, F_FORCE, F_INTERNAL, F_LOCKSTEP, F_SENSOR, F_STOP,  # noqa: F401
+                            F_STROKE, F_SUPPLY, F_WATCHDOG, FAULT, OFF, RUNNING)
 
 log = logging.getLogger(__name__)
 
-OFF, ARMED, RUNNING, FAULT = 0, 1, 2, 3
 STATE_NAMES = {OFF: "OFF", ARMED: "ARMED", RUNNING: "RUNNING", FAULT: "FAULT"}
 REQ_NONE, REQ_ARM, REQ_RUN, REQ_HOLD, REQ_STOP, REQ_RESET = range(6)
-F_WATCHDOG, F_STROKE, F_FORCE, F_SUPPLY, F_COMMAND_E2E, F_SENSOR, F_STOP, F_INTERNAL, F_LOCKSTEP = range(1, 10)
 FAULTS = {  # first_fault code -> status bit signal
     F_WATCHDOG: "fault_watchdog", F_STROKE: "fault_stroke", F_FORCE: "fault_force", F_SUPPLY: "fault_supply",
     F_COMMAND_E2E: "fault_command_e2e", F_SENSOR: "fault_sensor", F_STOP: "fault_stop_request",
@@ -162,7 +163,7 @@ class NodeReport:
     transitions: list[tuple[float, str, str]] = field(default_factory=list)
 
 
-class RigNode:
+class RigNode(GapHandling):
     """One rig on one bus. ``run()`` serves until ``stop`` is set; ``poll()`` serves one wake-up.
 
     Parameters
@@ -385,58 +386,6 @@ class RigNode:
             else:
                 self.report.valve_holds_waived += 1
         self._advance(duration)
-
-    def _hold_due_s(self) -> float | None:
-        """Real time: the rig time at which the valve hold nulls the held command (None: not pending)."""
-        if not self._hold_ns or self.state != RUNNING or self.valve_v == 0.0 or self._last_cmd_ns is None:
-            return None
-        return (self._last_cmd_ns + self._hold_ns - self._t0_ns) * 1e-9
-
-    def _null_held_valve(self) -> None:
-        """No command for ``valve_hold_s``: valve to null, still RUNNING (the next command drives it)."""
-        if self.valve_v != 0.0:
-            self.valve_v = 0.0
-            self.report.valve_holds += 1
-
-    def _tick_gap(self, tick: int) -> int:
-        """Controller periods since the last valid command, from its ``cycle_count``.
-
-        One, unless the tick moved on by more (the controller missed deadlines); a repeated tick (idle
-        heartbeat) or one behind (modulo 2**32: a new session) is one period; in lockstep the gap is
-        clipped at ``max_catch_up_s`` (a bogus counter must not make the rig integrate for hours)."""
-        last, self._last_tick = self._last_tick, tick
-        if last is None:
-            return 1
-        gap = (tick - last) & 0xFFFFFFFF
-        if gap == 0 or gap >= 1 << 31:
-            return 1
-        if gap > self._max_gap and self._lockstep:
-            self.report.catch_up_clipped += 1
-            gap = self._max_gap
-        return gap
-
-    def _advance_gap(self, gap: int) -> None:
-        """Lockstep: ``gap`` (> 1) periods since the last command, with the valve hold and the
-        watchdog acting at their instants of rig time inside the gap."""
-        self.report.tick_gaps += 1
-        self.report.max_tick_gap = max(self.report.max_tick_gap, gap)
-        start = self._rig_ns
-        end = start + gap * self._period_ns
-        while self._rig_ns < end:  # one piece per event (a FAULT has none left: the rest at null)
-            hold_at = start + self._hold_ns if (self._hold_ns and self.state == RUNNING
-                                                and self.valve_v != 0.0) else None
-            trip_at = start + self._watchdog_ns if self.state in (ARMED, RUNNING) else None
-            stop = end
-            for t in (hold_at, trip_at):  # strictly inside: a silence equal to a timeout is within it
-                if t is not None and self._rig_ns < t < stop:
-                    stop = t
-            self._rig_ns, duration_ns = stop, stop - self._rig_ns
-            self._advance(duration_ns / _NS)
-            if stop == hold_at:
-                self._null_held_valve()
-            if stop == trip_at and stop < end:
-                self.report.watchdog_silence_s = self._watchdog_ns / _NS
-                self._fault(F_WATCHDOG)
 
     def _supply_fault_injection(self) -> None:
         if not self._supply_lost and self.faults.sensor(self.sim_time_s, "supply_loss"):
