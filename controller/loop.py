@@ -151,6 +151,8 @@ class ControlLoop:
         self.stalls = 0
         faults = faults_from_tables(cfg.faults, "test definition")
         self._inject = CycleInjector(faults, self.dt_s, cfg.test.seed) if faults else None
+        for f in faults:
+            log.info("fault injection: %s", f.describe())
 
     # ----------------------------------------------------------------- frames
     def _now_s(self, ns: int) -> float:
