@@ -78,17 +78,20 @@ class SafetyMonitor:
             return Verdict(STOP, "feedback_timeout",
                            f"expected feedback age <= {c.feedback_timeout_s * 1e3:g} ms, got "
                            f"{feedback_age_s * 1e3:.1f} ms (cycle {cycle})")
-        for name, value in (("measured displacement", measured_m), ("measured force", force_n),
-                            ("target", target_m), ("command", command_m), ("valve voltage", valve_v)):
-            if not math.isfinite(value):
-                return Verdict(STOP, "non_finite", f"{name} is {value} at cycle {cycle}")
+        isfinite = math.isfinite
+        if not (isfinite(measured_m) and isfinite(force_n) and isfinite(target_m) and isfinite(command_m)
+                and isfinite(valve_v)):
+            for name, value in (("measured displacement", measured_m), ("measured force", force_n),
+                                ("target", target_m), ("command", command_m), ("valve voltage", valve_v)):
+                if not isfinite(value):
+                    return Verdict(STOP, "non_finite", f"{name} is {value} at cycle {cycle}")
         if abs(measured_m) > c.max_disp_m:
             return Verdict(STOP, "displacement_limit",
                            f"expected |disp_m| <= {c.max_disp_m:g}, got {measured_m:.6g} (cycle {cycle})")
         if abs(force_n) > c.max_force_n:
             return Verdict(STOP, "force_limit",
                            f"expected |force_n| <= {c.max_force_n:g}, got {force_n:.6g} (cycle {cycle})")
-        rate = self.e2e_error_rate
+        rate = self._win_bad / self._win_n if self._win_n else 0.0  # e2e_error_rate
         if self._win_n >= min(50, len(self._window)) and rate > c.e2e_stop_rate:
             return Verdict(STOP, "e2e_error_rate",
                            f"expected feedback error rate <= {c.e2e_stop_rate:.1%}, got {rate:.1%} over the "
