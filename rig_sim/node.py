@@ -13,10 +13,18 @@ What a real servo controller does, as seen from the CAN side:
 * latches a FAULT (valve null) on: watchdog (no valid command for ``watchdog_timeout_s`` while ARMED or
   RUNNING), stroke limit, force limit, supply-pressure loss, a burst of corrupted command frames, an
   internal error; only ``RESET_FAULTS`` clears it (to OFF), then ``ARM`` again;
+* valve hold (``valve_hold_s``, off by default here, 3 ms in the shipped rig file): no valid command
+  for that long while RUNNING -> valve to null, the rig stays RUNNING and takes the next command (a CAN
+  analog output module's output timeout). A stalled controller then leaves the piston where it was,
+  instead of moving it on at the held command's velocity; the watchdog FAULT comes later;
 * clocks: *realtime* integrates the physics against the wall clock (command held between frames);
-  *lockstep* advances exactly one controller period per valid command, so a run is deterministic. In
-  lockstep every rig-side timer (fault delays, status and hydraulics cadence, bus-load windows) runs on
-  rig time, never on the wall clock; only the lockstep watchdog is a wall-clock timeout.
+  *lockstep* advances one controller period per valid command, so a run is deterministic: the
+  command's ``cycle_count`` is the controller's clock tick, and a command whose tick is more than one
+  ahead of the previous one (the controller missed deadlines: a stall) advances that many periods,
+  with the valve hold and the watchdog acting inside the gap in rig time. A repeated or smaller tick
+  (idle heartbeats repeat theirs, a new session starts at 0) counts as one period. In lockstep every
+  rig-side timer (fault delays, status and hydraulics cadence, bus-load windows) runs on rig time; the
+  wall-clock ``lockstep_timeout_s`` is a second watchdog for a controller that vanished.
 
 The plant is any object with ``reset()``, ``advance(valve_v, duration_s)``, ``sample()``,
 ``set_supply_pressure_pa(p)`` and ``dt_s`` (internal step) (see :mod:`rig_sim.plant`).
@@ -40,13 +48,14 @@ from controller.errors import ConfigError
 from controller.link import codec
 from controller.link.wire import frame_bits
 from rig_sim.faults import FaultPlan
+from rig_sim.gaps import GapHandling
+from rig_sim.states import (ARMED, F_COMMAND_E2E, F_FORCE, F_INTERNAL, F_LOCKSTEP, F_SENSOR, F_STOP,  # noqa: F401
+                            F_STROKE, F_SUPPLY, F_WATCHDOG, FAULT, OFF, RUNNING)
 
 log = logging.getLogger(__name__)
 
-OFF, ARMED, RUNNING, FAULT = 0, 1, 2, 3
 STATE_NAMES = {OFF: "OFF", ARMED: "ARMED", RUNNING: "RUNNING", FAULT: "FAULT"}
 REQ_NONE, REQ_ARM, REQ_RUN, REQ_HOLD, REQ_STOP, REQ_RESET = range(6)
-F_WATCHDOG, F_STROKE, F_FORCE, F_SUPPLY, F_COMMAND_E2E, F_SENSOR, F_STOP, F_INTERNAL, F_LOCKSTEP = range(1, 10)
 FAULTS = {  # first_fault code -> status bit signal
     F_WATCHDOG: "fault_watchdog", F_STROKE: "fault_stroke", F_FORCE: "fault_force", F_SUPPLY: "fault_supply",
     F_COMMAND_E2E: "fault_command_e2e", F_SENSOR: "fault_sensor", F_STOP: "fault_stop_request",
@@ -80,6 +89,8 @@ class NodeSettings:
     min_supply_pressure_pa: float = 15e6
     wire_bitrate: int | None = None         # emulate CAN wire time at this bitrate (None: off)
     max_catch_up_s: float = 0.2             # realtime: a longer stall is skipped, not integrated
+    #                                         (lockstep: the longest tick gap integrated)
+    valve_hold_s: float = 0.0               # no valid command this long while RUNNING -> valve null (0: off)
     command_error_budget: float = 10.0      # leaky bucket: +1 per bad command frame, -0.1 per good
 
     def __post_init__(self) -> None:
@@ -101,6 +112,8 @@ class NodeSettings:
              "in 1000..10000000 bit/s", self.wire_bitrate)
         need(self.max_catch_up_s > 0, "max_catch_up_s", "> 0 s", self.max_catch_up_s)
         need(self.command_error_budget >= 0, "command_error_budget", ">= 0", self.command_error_budget)
+        need(self.valve_hold_s == 0 or self.period_s < self.valve_hold_s <= 10.0, "valve_hold_s",
+             f"0 (off) or in ({self.period_s:g}, 10] s (longer than one command period)", self.valve_hold_s)
 
 
 @dataclass
@@ -116,7 +129,10 @@ class NodeReport:
     a whole one-second window (both ``None`` without ``wire_bitrate``); ``bus_load_1s`` the load of
     each whole window (the last hour at most). ``watchdog_silence_s`` is the
     command silence the watchdog measured when it tripped. ``valve_current_a`` / ``spool_norm`` are the
-    valve's state at exit (0 at null).
+    valve's state at exit (0 at null). ``valve_holds`` counts the times the valve hold nulled a held
+    command, ``valve_holds_waived`` (real time) the silences it let pass because the next command's
+    tick showed a late delivery, not a controller stall; ``tick_gaps`` the lockstep commands that advanced more than one period, ``max_tick_gap``
+    the largest such gap in periods.
     """
 
     state: str = "OFF"
@@ -140,11 +156,15 @@ class NodeReport:
     valve_current_a: float = 0.0
     spool_norm: float = 0.0
     faults_injected: dict[str, int] = field(default_factory=dict)
+    valve_holds: int = 0
+    valve_holds_waived: int = 0
+    tick_gaps: int = 0
+    max_tick_gap: int = 0
     link: dict[str, Any] = field(default_factory=dict)
     transitions: list[tuple[float, str, str]] = field(default_factory=list)
 
 
-class RigNode:
+class RigNode(GapHandling):
     """One rig on one bus. ``run()`` serves until ``stop`` is set; ``poll()`` serves one wake-up.
 
     Parameters
@@ -172,6 +192,11 @@ class RigNode:
         self.faults = faults or FaultPlan()
         self._now_ns = clock_ns
         self._lockstep = settings.clock == "lockstep"
+        # Frame timestamps (python-can: epoch seconds, set by the transport on receipt or send) are
+        # mapped onto the wall clock only when that clock is the real one (tests inject a fake one).
+        self._stamps = clock_ns is time.perf_counter_ns
+        self._epoch_minus_wall_ns = time.time_ns() - time.perf_counter_ns()
+        self._last_arrival_ns = 0
         self._wire = bool(settings.wire_bitrate) and not self._lockstep  # emulated wire time (real time)
         self._period_ns = int(round(settings.period_s * _NS))
         self._status_period_ns = int(round(settings.status_period_s * _NS))
@@ -187,6 +212,11 @@ class RigNode:
         self._t0_ns = clock_ns()       # rig time 0 on the wall clock (moves forward over a clipped stall)
         self._wall0_ns = self._t0_ns   # when the node started (does not move)
         self._last_cmd_ns: int | None = None  # wall clock of the last valid command (or of ARM)
+        self._last_tick: int | None = None    # cycle_count of the last valid command
+        self._hold_waiting = False             # real time: integration stopped at the valve hold instant
+        self._hold_ns = int(round(settings.valve_hold_s * _NS))
+        self._watchdog_ns = int(round(settings.watchdog_timeout_s * _NS))
+        self._max_gap = max(1, int(settings.max_catch_up_s / settings.period_s))
         self._next_status_ns = 0
         self._next_hyd_ns = 0
         self._status_dirty = True
@@ -245,17 +275,36 @@ class RigNode:
             self._fault(F_INTERNAL)
             frame = None
         now = self._now_ns()
+        at = now if frame is None or self._lockstep else self._arrival_ns(frame, now)
         if not self._lockstep:
-            self._advance_realtime(now)
+            self._advance_realtime(at)
         if frame is not None:
             self._count_bits(len(frame.data))
-            self._handle(frame, now)
+            self._handle(frame, at)
         self._watchdog(now)
         hyd_due = self._silent_hydraulics_due_ns()
         if hyd_due is not None and now >= hyd_due:
             self._send_hydraulics()
         self._status(now)
         self._flush()
+
+    def _arrival_ns(self, frame: can.Message, now_ns: int) -> int:
+        """When ``frame`` reached the rig, on the wall clock (real time).
+
+        A rig process that was descheduled for a few ms finds several commands queued. A real rig
+        would have applied each when it arrived, so the physics is integrated up to each command's
+        arrival (its transport timestamp) and not up to the moment this process woke up: a stall of
+        the simulator is not a stall of the simulated hydraulics. The answers still leave late, as
+        they would from a late node. Without a usable timestamp (none, in the future, older than
+        ``max_catch_up_s``, or before the previous frame's) the frame counts as arriving now.
+        """
+        if not self._stamps or not frame.timestamp:
+            return now_ns
+        at = int(frame.timestamp * 1e9) - self._epoch_minus_wall_ns
+        if at > now_ns or now_ns - at > self.s.max_catch_up_s * _NS or at < self._last_arrival_ns:
+            return now_ns
+        self._last_arrival_ns = at
+        return at
 
     def shutdown(self) -> None:
         """Valve to null, a last status, final figures."""
@@ -290,6 +339,8 @@ class RigNode:
             due.append(self._on_wire[0][0])
         if self.state in (ARMED, RUNNING) and self._last_cmd_ns is not None:
             due.append(self._last_cmd_ns + int(self.s.watchdog_timeout_s * _NS) + 1)
+            if self._hold_waiting:  # the valve hold's verdict by deadline
+                due.append(self._last_cmd_ns + self._hyd_period_ns)
         return min(due)
 
     def _silent_hydraulics_due_ns(self) -> int | None:
@@ -321,19 +372,46 @@ class RigNode:
         self._supply_fault_injection()
         self._limits()
 
-    def _advance_realtime(self, now_ns: int) -> None:
+    def _advance_realtime(self, now_ns: int, hold_verdict: bool | None = None) -> None:
+        """Integrate up to the wall clock ``now_ns`` (command held between frames).
+
+        Valve hold: the integration stops at the hold instant until it is known whether the silence
+        was the controller's (the next command's tick jumped: it missed deadlines) or only a late
+        delivery (consecutive ticks: a loaded bus or hub, or this process itself descheduled, both of
+        which a real rig on a real bus does not have); ``hold_verdict`` is that answer. No command
+        by the time the plant is next observed (the silent-hydraulics period) counts as a stall.
+        Nobody sees the plant in between, so deciding late changes no frame already sent."""
         dt_int = self.plant.dt_s
         behind = (now_ns - self._t0_ns) * 1e-9 - self.sim_time_s
         if behind < dt_int:
             return
-        if behind > self.report.max_lag_s:
+        if behind > self.report.max_lag_s and not self._hold_waiting:
             self.report.max_lag_s = behind
             self.report.max_lag_at_s = self.sim_time_s
         if behind > self.s.max_catch_up_s:  # stalled (e.g. SIGSTOP): jump, do not spiral
             self.report.catch_up_clipped += 1
             self._t0_ns += int((behind - self.s.max_catch_up_s) * 1e9)
             behind = self.s.max_catch_up_s
-        self._advance(math.floor(behind / dt_int) * dt_int)
+        duration = math.floor(behind / dt_int) * dt_int
+        hold_at = self._hold_due_s()
+        if hold_at is None:
+            self._hold_waiting = False
+        elif hold_at < self.sim_time_s + duration:
+            # the valve hold ends inside this interval: held command up to it, then the verdict
+            first = max(0.0, math.floor((hold_at - self.sim_time_s) / dt_int) * dt_int)
+            self._advance(first)
+            duration -= first
+            if hold_verdict is None:
+                if now_ns < self._last_cmd_ns + self._hyd_period_ns:
+                    self._hold_waiting = True
+                    return
+                hold_verdict = True
+            self._hold_waiting = False
+            if hold_verdict:
+                self._null_held_valve()
+            else:
+                self.report.valve_holds_waived += 1
+        self._advance(duration)
 
     def _supply_fault_injection(self) -> None:
         if not self._supply_lost and self.faults.sensor(self.sim_time_s, "supply_loss"):
@@ -371,12 +449,18 @@ class RigNode:
             self._control(int(rx.values["control_request"]), now_ns)
 
     def _command(self, values: dict[str, float], counter: int, now_ns: int) -> None:
+        gap = self._tick_gap(int(values["cycle_count"]))
+        if self._hold_waiting:  # real time: the valve hold waited for this tick (see _advance_realtime)
+            self._advance_realtime(now_ns, hold_verdict=gap > 1)
         self._last_cmd_ns = now_ns
         self._cmd_count += 1
         self.report.commands_valid += 1
         if self._lockstep:
-            self._rig_ns += self._period_ns
-            self._advance(self.s.period_s)  # the physics between the previous command and this one
+            if gap == 1:
+                self._rig_ns += self._period_ns
+                self._advance(self.s.period_s)  # the physics between the previous command and this one
+            else:  # the controller missed gap - 1 deadlines: the rig ran on without commands
+                self._advance_gap(gap)
             self._flush()  # frames held back in rig time (delay faults) that are due by now
         self._send_feedback(counter)
         if self._cmd_count % self.s.hydraulics_every == 0:
