@@ -61,6 +61,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write every run as JSON here")
     args = parser.parse_args(argv)
     trees = [t.resolve() for t in (args.tree or [ROOT])]
+    sys.path.insert(0, str(ROOT))
+    from controller.machine import calibrate, calibration_line
+
+    cal = calibrate()
+    print(calibration_line(cal), flush=True)  # beside the figures: which machine (issue 11, item 8)
     load0 = os.getloadavg()
     runs: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -81,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{med['compute_p50_us']:.0f} us p99 {med['compute_p99_us']:.0f} us")
     print(f"load average before {load0[0]:.2f}, after {load1[0]:.2f} (1 min); {os.cpu_count()} CPUs")
     if args.json:
-        args.json.write_text(json.dumps({"runs": runs, "load_before": load0, "load_after": load1}, indent=1))
+        args.json.write_text(json.dumps({"runs": runs, "load_before": load0, "load_after": load1,
+                                         "machine_speed": cal}, indent=1))
     return 0
 
 
