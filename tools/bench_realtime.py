@@ -11,8 +11,9 @@ Python), on the embedded default bus:
 ``--load`` runs ``tools/load_generator.py`` (one CPU-bound and one file-I/O-heavy normal-priority
 process) beside every run. Prints the machine-speed calibration first, then one row per run (final
 states, J2/J4, per-cycle compute p50/p99 and late cycles read from each run's ``metrics.json``) and a
-summary line. Each run gets its own private network namespace when run as root (``unshare -n``), so
-that two benchmarks never share a bus.
+summary line. Each run gets its own host-bus channel (``RTHS_HOSTBUS_CHANNEL``) and, when run as root,
+its own private network namespace (``unshare -n``, for the hub and udp_multicast), so that two
+benchmarks never share a bus.
 
     python tools/bench_realtime.py demo --runs 5 [--load] [--json OUT.json]
     python tools/bench_realtime.py readme --runs 5 [--load]
@@ -37,6 +38,11 @@ BIN = Path(sys.executable).parent
 def program(name: str) -> list[str]:
     exe = BIN / name
     return [str(exe)] if exe.exists() else [name]
+
+
+def own_channel() -> None:
+    """A host-bus channel of this benchmark run's own (a path-named bus: a netns does not separate it)."""
+    os.environ["RTHS_HOSTBUS_CHANNEL"] = f"bench-{os.getpid()}-{time.monotonic_ns()}"
 
 
 def isolate(cmd: list[str]) -> list[str]:
@@ -130,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     base = args.out or Path(tempfile.mkdtemp(prefix=f"bench-{args.job}-"))
     results = []
     for i in range(args.runs):
+        own_channel()
         load = start_load(400.0) if args.load else None
         try:
             time.sleep(1.0 if load else 0.0)
