@@ -365,3 +365,17 @@ def test_benchmark_perturbations_are_seeded_with_published_sigma():
     # the config key selects a perturbed plant
     plant = BenchmarkPlant(variant(benchmark_rig_config(), benchmark__perturbation_seed=1), 0)
     assert dataclasses.replace(plant.params, perturbation_seed=None) == a
+
+
+def test_sample_follows_every_change_of_state(cfg):
+    """sample() is built once per advance; a supply change, an advance and a reset show at once."""
+    plant = HydraulicPlant(cfg, 0)
+    plant.advance(1.0, 1e-3)
+    first = plant.sample()
+    assert plant.sample() is first  # no new state: the same sample
+    plant.set_supply_pressure_pa(16e6)
+    assert plant.sample().supply_pa == 16e6
+    plant.advance(1.0, 1e-3)
+    assert plant.sample().time_s == pytest.approx(2e-3) and plant.sample().true_disp_m != first.true_disp_m
+    plant.reset()
+    assert plant.sample().time_s == 0.0 and plant.sample().supply_pa == cfg.cylinder.supply_pressure_pa
