@@ -29,6 +29,7 @@ __all__ = ["stall_metrics", "describe_stall"]
 BEFORE_S = 0.5
 AFTER_S = 1.0
 SETTLED_S = 0.05
+MAX_LISTED = 20  # stalls described one by one in metrics.json besides the injected ones
 RUNNING_CODE = 3  # controller.safety.STATE_CODE["RUNNING"] (kept literal: no import of the loop side)
 
 
@@ -108,7 +109,20 @@ def stall_metrics(tel: np.ndarray, events: Iterable[Mapping[str, Any]], dt_s: fl
             except (KeyError, ValueError, IndexError):
                 pass
         details.append(d)
-    out["stalls"] = details
+    # A loaded machine stalls hundreds of times a run: metrics.json (and `rths run --json` on a pipe)
+    # keeps every injected stall and the MAX_LISTED worst others by peak error, in time order; the
+    # figures over all of them stay beside.
+    peaks = [d["peak_error_m"] for d in details if d["peak_error_m"] is not None]
+    recs = [d["recovery_s"] for d in details if d.get("recovery_s") is not None]
+    if details:
+        out["peak_error_max_m"] = max(peaks) if peaks else None
+        out["recovery_max_s"] = max(recs) if recs else None
+        out["not_recovered"] = sum(1 for d in details if "recovery_s" in d and d["recovery_s"] is None)
+    worst = sorted((d for d in details if not d["injected"]),
+                   key=lambda d: -(d["peak_error_m"] or 0.0))[:MAX_LISTED]
+    keep = {id(d) for d in worst} | {id(d) for d in details if d["injected"]}
+    out["stalls"] = [d for d in details if id(d) in keep]
+    out["stalls_listed"] = len(out["stalls"])
     other = len(stalls) - len(in_run)
     if other:
         out["stalls_outside_running"] = other

@@ -112,3 +112,31 @@ def test_faults_come_from_the_file_and_the_command_line_and_are_validated(tmp_pa
     assert err.value.key == "faults.stall.duration" and str(path) in str(err.value)
     with pytest.raises(ConfigError, match="unknown fault kind 'freeze'"):
         load_test(path, faults=["freeze:at_s=1"])
+
+
+def test_many_stalls_list_the_injected_and_the_worst_and_keep_the_totals():
+    """A loaded machine stalls hundreds of times a run; metrics.json must stay small (it also goes to
+    a pipe with `rths run --json`) but keep every injected stall and the worst ones."""
+    from controller import ridethrough as rt
+
+    n = 4000
+    dt = 1e-3
+    tel = np.zeros(n, dtype=[("cycle", "<i8"), ("state", "i1"), ("target_m", "<f8"), ("measured_m", "<f8"),
+                             ("feedback_new", "i1")])
+    tel["cycle"] = np.arange(n)
+    tel["state"] = rt.RUNNING_CODE
+    tel["feedback_new"] = 1
+    events = []
+    for i, c in enumerate(range(100, 3900, 30)):  # 127 stalls, the error after stall i grows with i
+        tel["measured_m"][c:c + 5] = -1e-6 * (i + 1)
+        events.append({"kind": "stall", "cycle": c, "running_cycle": c, "lateness_s": 0.01,
+                       "missed_cycles": 10, "injected": i == 3})
+    out = rt.stall_metrics(tel, events, dt)
+    assert out["stalls_recorded"] == 127
+    listed = out["stalls"]
+    assert len(listed) == rt.MAX_LISTED + 1 == out["stalls_listed"]
+    assert [s["cycle"] for s in listed] == sorted(s["cycle"] for s in listed)
+    assert any(s["injected"] and s["cycle"] == 190 for s in listed)
+    worst = sorted(s["peak_error_m"] for s in listed if not s["injected"])
+    assert worst[0] == pytest.approx(1e-6 * (127 - rt.MAX_LISTED + 1))
+    assert out["peak_error_max_m"] == pytest.approx(127e-6)
