@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
@@ -93,6 +94,16 @@ class LoopResult:
     injection: dict[str, Any] | None = None  # what the fault injector did (None: nothing injected)
 
 
+def _values_getter(keys: tuple[str, ...]) -> Callable[[dict], tuple]:
+    """``get(d) -> tuple``: the values of ``keys`` in ``d``, in that order (one C call per dict)."""
+    if len(keys) > 1:
+        return operator.itemgetter(*keys)
+    if keys:
+        key = keys[0]
+        return lambda d: (d[key],)
+    return lambda d: ()
+
+
 def _cosine_ramp(start_m: float, end_m: float, j: int, n: int) -> float:
     """Sample j (0..n-1) of a raised-cosine ramp that reaches ``end_m`` at the last sample."""
     s = 0.5 - 0.5 * math.cos(math.pi * (j + 1) / n)
@@ -124,6 +135,11 @@ class ControlLoop:
         self.safety = sf.SafetyMonitor(cfg.safety, self.dt_s)
         self._law_keys = tuple(LAW_DIAGNOSTIC_KEYS)  # the run folder schema uses the same order
         self._comp_keys = tuple(self.comp.DIAGNOSTIC_KEYS)
+        self._law_values = _values_getter(self._law_keys)
+        self._comp_values = _values_getter(self._comp_keys)
+        # the frames of every cycle, without a dict on the way (same frames, classes and counters)
+        self._read_feedback = link.reader("RIG_Feedback", ("disp_m", "force_n", "command_counter_echo"))
+        self._encode_command = link.encoder("RTHS_Command", ("command_mode", "valve_cmd_v", "cycle_count"))
         # the measurement as last received
         self.fb_disp_m = math.nan
         self.fb_force_n = math.nan
@@ -159,19 +175,32 @@ class ControlLoop:
         return (ns - self._t0_ns) * 1e-9
 
     def _send(self, name: str, values: dict) -> None:
-        msg = self.link.encode(name, values)
+        self._put(self.link.encode(name, values), name == "RTHS_Command")
+
+    def _put(self, msg: can.Message, command: bool) -> None:
         now = time.perf_counter_ns()
         try:
             self.bus.send(msg)
         except can.CanError as err:
             log.warning("send failed: %s", err)
-        self.run.frame(self._now_s(now), msg, rx=False)
-        if name == "RTHS_Command":
+        self.run.frame((now - self._t0_ns) * 1e-9, msg, False)
+        if command:
             self._cmd_counter = msg.data[1] & 0x0F
 
     def _take(self, frame: can.Message) -> None:
         now = time.perf_counter_ns()
-        self.run.frame(self._now_s(now), frame, rx=True)
+        self.run.frame((now - self._t0_ns) * 1e-9, frame, True)
+        fb = self._read_feedback(frame, now)
+        if fb is not None:  # RIG_Feedback, classified: its values, or the class of a frame not used
+            if fb.__class__ is tuple:
+                self.safety.note_frame(False)
+                self.fb_disp_m, self.fb_force_n, echo = fb
+                self.fb_ns = now
+                self.fb_counter_echo = int(echo)
+                self.fb_new = True
+            else:
+                self.safety.note_frame(fb in BAD_FEEDBACK)
+            return
         rx = self.link.classify(frame, now)
         if rx.name == "RIG_Feedback":
             self.safety.note_frame(rx.kind in BAD_FEEDBACK)
@@ -278,9 +307,8 @@ class ControlLoop:
     def _cycle_io(self, valve_v: float, active: bool, echo_timeout_s: float | None = None) -> None:
         """Send this cycle's command; in lockstep also wait for its reply (``echo_timeout_s``, default
         ``feedback_timeout_s * 200`` of wall time: a lockstep rig may be slow)."""
-        self._send("RTHS_Command", {"command_mode": 1 if active else 0,
-                                    "valve_cmd_v": max(-10.0, min(10.0, valve_v)),
-                                    "cycle_count": (self.cycle + self._missed_ticks) & 0xFFFFFFFF})
+        self._put(self._encode_command(1 if active else 0, max(-10.0, min(10.0, valve_v)),
+                                       (self.cycle + self._missed_ticks) & 0xFFFFFFFF), True)
         if self.lockstep:
             self.fb_new = False
             self._wait_echo(self.cfg.safety.feedback_timeout_s * 200 if echo_timeout_s is None
@@ -469,14 +497,15 @@ class ControlLoop:
     def _record(self, state, target, command, x_m, f_n, valve, age_s, fb_new, period_ns, lateness_ns,
                 t_work) -> None:
         # one tuple in telemetry.BASE_COLUMNS order, then law_* and comp_* diagnostics
-        law = self.law.diagnostics()
-        comp = self.comp.diagnostics()
+        law = self._law_values(self.law.diagnostics())
+        comp = self._comp_values(self.comp.diagnostics())
         compute_us = (time.perf_counter_ns() - t_work) * 1e-3
+        cycle = self.cycle
         self.run.telemetry.append((
-            self.cycle, self.cycle * self.dt_s, sf.STATE_CODE[state], target, command, x_m, f_n, valve,
+            cycle, cycle * self.dt_s, sf.STATE_CODE[state], target, command, x_m, f_n, valve,
             age_s if age_s < 1e300 else -1.0, fb_new, period_ns * 1e-3, lateness_ns * 1e-3, self.rig_state,
-            compute_us, *[law[k] for k in self._law_keys], *[comp[k] for k in self._comp_keys]))
-        self.cycle += 1
+            compute_us, *law, *comp))
+        self.cycle = cycle + 1
 
     # ----------------------------------------------------------------- endings
     def _finish(self) -> None:

@@ -41,6 +41,7 @@ BASE_COLUMNS: tuple[tuple[str, str], ...] = (
 )
 FRAME_DTYPE = np.dtype([("t_s", "<f8"), ("id", "<u4"), ("dlc", "u1"), ("rx", "u1"), ("data", "u1", (8,))])
 _FRAME_STRUCT = struct.Struct("<dIBB8s")
+_FRAME_SIZE = _FRAME_STRUCT.size
 
 
 def telemetry_dtype(extra: Iterable[str]) -> np.dtype:
@@ -71,6 +72,7 @@ class ChunkWriter:
     def __init__(self, path: Path, dtype: np.dtype, chunk: int):
         self.dtype = dtype
         self.buf = np.zeros(chunk, dtype=dtype)
+        self.size = chunk  # records per chunk
         self.n = 0
         self.total = 0
         self._fh = open(path, "ab", buffering=0)
@@ -91,7 +93,7 @@ class ChunkWriter:
         Packed with :mod:`struct` into the chunk's bytes (the same bytes as numpy's assignment, about
         half its cost); a value struct refuses (a float32 beyond its range, an int8 beyond ±127) goes
         through numpy's assignment, which decides as before."""
-        if self.n == len(self.buf):
+        if self.n == self.size:
             self.flush()
         packer = self._packer
         if packer is None:
@@ -147,13 +149,20 @@ class RunFolder:
         self._events.write(json.dumps(sanitize(rec)) + "\n")
 
     def frame(self, t_s: float, msg, rx: bool) -> None:
-        data = bytes(msg.data[:8])
+        data = msg.data
+        n = len(data)
         frames = self.frames
-        if frames.n == len(frames.buf):
+        if frames.n == frames.size:
             frames.flush()
-        # FRAME_DTYPE's bytes: t_s, id, dlc, rx, 8 data bytes (zero-padded by the "8s" code)
-        _FRAME_STRUCT.pack_into(frames._raw, frames.n * _FRAME_STRUCT.size, t_s, msg.arbitration_id,
-                                len(data), 1 if rx else 0, data)
+        # FRAME_DTYPE's bytes: t_s, id, dlc, rx, 8 data bytes (the "8s" code pads with zeros or cuts;
+        # it takes bytes and bytearray as they are, anything else as bytes of its first 8 items)
+        try:
+            _FRAME_STRUCT.pack_into(frames._raw, frames.n * _FRAME_SIZE, t_s, msg.arbitration_id,
+                                    n if n < 8 else 8, 1 if rx else 0, data)
+        except struct.error:
+            data = bytes(data[:8])
+            _FRAME_STRUCT.pack_into(frames._raw, frames.n * _FRAME_SIZE, t_s, msg.arbitration_id,
+                                    len(data), 1 if rx else 0, data)
         frames.n += 1
 
     def flush(self) -> None:

@@ -14,11 +14,12 @@ masks and a CRC table, bit-exact to cantools and tested against it); a message i
 """
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import can
 import cantools
@@ -99,6 +100,21 @@ def _data_id(msg: Any) -> int | None:
     except AttributeError:
         return None
     return None if attr is None else int(attr.value)
+
+
+_Message = can.Message
+# python-can's documented parameter order, as far as the frames of this module need it: positional
+# arguments cost a third less than keywords; should a release change the order, keywords are used
+_POSITIONAL = tuple(inspect.signature(can.Message).parameters)[:8] == (
+    "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc",
+    "data")
+
+
+def _new_message(frame_id: int, data: bytearray) -> can.Message:
+    """The frame :meth:`Link.encode` returns: a standard-ID data frame."""
+    if _POSITIONAL:
+        return _Message(0.0, frame_id, False, False, False, None, None, data)
+    return _Message(arbitration_id=frame_id, data=data, is_extended_id=False)  # pragma: no cover
 
 
 @dataclass(slots=True)
@@ -235,7 +251,7 @@ class Link:
         if protected is None:  # not compiled, or refused: cantools decides (and raises)
             protected = self._encode_cantools(info, values, counter)
         self.stats.sent[name] += 1
-        return can.Message(arbitration_id=info.frame_id, data=protected, is_extended_id=False)
+        return _new_message(info.frame_id, protected)
 
     @staticmethod
     def _encode_cantools(info: _MsgInfo, values: Mapping[str, float], counter: int) -> bytearray:
@@ -251,6 +267,33 @@ class Link:
             raise
         return apply_profile2_crc(payload, info.data_id)
 
+    def encoder(self, name: str, signals: tuple[str, ...]) -> Callable[..., can.Message]:
+        """``encode(*values)``: :meth:`encode` of message ``name`` with the values of ``signals`` given
+        in that order (each signal but the E2E ones exactly once), without a dict on the way: for a
+        message sent every cycle. Same frame, counter, statistics and errors as :meth:`encode`."""
+        info = self._by_name[name]
+        signals = tuple(signals)
+        expected = [s.name for s in info.msg.signals if s.name not in (E2E_CRC, E2E_COUNTER)]
+        if sorted(signals) != sorted(expected):
+            raise ValueError(f"message {name}: expected each of {', '.join(expected)} once, got "
+                             f"{', '.join(signals) or 'none'}")
+        fast = info.compiled.positional_encoder(signals) if info.compiled is not None else None
+        frame_id = info.frame_id
+        positional = _POSITIONAL
+
+        def encode(*values: Any) -> can.Message:
+            counter = info.tx_counter
+            info.tx_counter = (counter + 1) % COUNTER_MODULO
+            protected = fast(counter, *values) if fast is not None else None
+            if protected is None:  # not compiled, or refused: cantools decides (and raises)
+                protected = self._encode_cantools(info, dict(zip(signals, values)), counter)
+            self.stats.sent[name] += 1
+            if positional:  # _new_message, inline: this runs every cycle
+                return _Message(0.0, frame_id, False, False, False, None, None, protected)
+            return _new_message(frame_id, protected)  # pragma: no cover
+
+        return encode
+
     def frame_id(self, name: str) -> int:
         return self._by_name[name].frame_id
 
@@ -265,6 +308,10 @@ class Link:
             result = self._classify(frame, now_ns)
         except Exception:  # noqa: BLE001 - a frame must never crash the process
             result = Received(OUT_OF_RANGE)
+        self._count(result)
+        return result
+
+    def _count(self, result: Received) -> None:
         stats = self.stats
         stats.received_total += 1
         stats.classes[result.kind] += 1
@@ -272,7 +319,6 @@ class Link:
             stats.per_message[result.name][result.kind] += 1
         if result.lost:
             stats.lost_frames += result.lost
-        return result
 
     def _classify(self, frame: can.Message, now_ns: int) -> Received:
         if frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id or frame.is_fd:
@@ -318,6 +364,72 @@ class Link:
         info.rx_counter = counter
         info.rx_newest_ns = now_ns
         return Received(kind, name, values, counter, lost)
+
+    def reader(self, name: str, signals: tuple[str, ...]) -> Callable[[can.Message, int], tuple | str | None]:
+        """``read(frame, now_ns)``: :meth:`classify` specialised for message ``name``, for the message
+        received every cycle. For a data frame with that message's standard ID it does what
+        :meth:`classify` does (the same class, counters and sequence state) and returns the values of
+        ``signals`` as a tuple if the frame is usable, else its class; for any other frame (another
+        ID, a remote, error, extended or FD frame, or one whose bytes raise on the way) it changes
+        nothing and returns ``None``: the caller classifies that one with :meth:`classify`."""
+        info = self._by_name[name]
+        signals = tuple(signals)
+        frame_id, length = info.frame_id, info.length
+        comp = info.compiled
+        if comp is None or info.own:  # cantools' decoder, or never ours: the general path
+            def read_general(frame: can.Message, now_ns: int) -> tuple | str | None:
+                if frame.arbitration_id != frame_id or frame.is_error_frame or frame.is_remote_frame \
+                        or frame.is_extended_id or frame.is_fd:
+                    return None
+                try:
+                    rx = self._classify(frame, now_ns)
+                except Exception:  # noqa: BLE001 - classify() decides (and counts) what raises
+                    return None
+                self._count(rx)
+                if rx.kind not in USABLE:
+                    return rx.kind
+                return tuple(rx.values[s] for s in signals)
+
+            return read_general
+        crc = comp.crc
+        decode = comp.tuple_decoder(signals)
+
+        def read(frame: can.Message, now_ns: int) -> tuple | str | None:
+            if frame.arbitration_id != frame_id or frame.is_error_frame or frame.is_remote_frame \
+                    or frame.is_extended_id or frame.is_fd:
+                return None
+            try:  # the checks of _classify, in its order; nothing is changed before they are done
+                data = frame.data
+                if len(data) != length or frame.dlc != length:
+                    kind = WRONG_LENGTH
+                elif crc(data) != data[0]:
+                    kind = CRC_ERROR
+                else:
+                    values = decode(data)
+                    kind = OUT_OF_RANGE if values is None else VALID
+                    counter = data[1] & 0x0F
+            except Exception:  # noqa: BLE001 - classify() decides (and counts) what raises
+                return None
+            stats = self.stats
+            if kind is VALID:
+                last = info.rx_counter
+                newest = info.rx_newest_ns
+                if last is not None and newest is not None and now_ns - newest <= self.resync_after_ns:
+                    delta = (counter - last) % COUNTER_MODULO
+                    if delta == 0:
+                        kind = COUNTER_REPEAT
+                    elif delta != 1:
+                        kind = COUNTER_JUMP
+                        stats.lost_frames += delta - 1
+                if kind is not COUNTER_REPEAT:
+                    info.rx_counter = counter
+                    info.rx_newest_ns = now_ns
+            stats.received_total += 1
+            stats.classes[kind] += 1
+            stats.per_message[name][kind] += 1
+            return values if kind is VALID or kind is COUNTER_JUMP else kind
+
+        return read
 
     # ---------------------------------------------------------------- freshness
     def age_s(self, name: str, now_ns: int) -> float:

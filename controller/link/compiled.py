@@ -175,6 +175,39 @@ class CompiledMessage:
         #: ``decode(scaling=True, decode_choices=False)``), or ``None`` if one is outside ``rx_ranges``;
         #: ``data`` must be 8 bytes
         self.decode: Callable[[bytes | bytearray], dict[str, int | float] | None] = consts["decode"]
+        self._msg, self._crc_signal, self._counter_signal = msg, crc_signal, counter_signal
+        self._rx_bounds = {r[0]: r[1:] for r in rx_ranges}
+        self._consts = consts
+
+    def value_signals(self) -> tuple[str, ...]:
+        """The signals :meth:`encode` takes from its ``values`` (all but the E2E ones), in DBC order."""
+        return tuple(s.name for s in self._msg.signals if s.name not in (self._crc_signal, self._counter_signal))
+
+    def positional_encoder(self, signals: Iterable[str]) -> Callable[..., bytearray | None]:
+        """``encode(counter, *values)`` with the values of ``signals`` in that order (each signal of
+        :meth:`value_signals` exactly once): the bytes of :meth:`encode` without building a dict."""
+        signals = tuple(signals)
+        if sorted(signals) != sorted(self.value_signals()):
+            raise ValueError(f"message {self.name}: expected each of {', '.join(self.value_signals())} "
+                             f"once, got {', '.join(signals) or 'none'}")
+        consts = dict(self._consts)
+        lines = _encoder_lines(self._msg, self._crc_signal, self._counter_signal, consts, args=signals)
+        exec(_compile("\n".join(lines) + "\n", f"<positional codec of DBC message {self.name}>"), consts)
+        return consts["encode"]
+
+    def tuple_decoder(self, signals: Iterable[str]) -> Callable[[bytes | bytearray], tuple | None]:
+        """``decode(data) -> tuple | None``: the values of ``signals`` in that order, with every
+        signal checked as :meth:`decode` checks it (``None`` where :meth:`decode` gives ``None``)."""
+        signals = tuple(signals)
+        names = [s.name for s in self._msg.signals]
+        unknown = [s for s in signals if s not in names]
+        if unknown or not signals:
+            raise ValueError(f"message {self.name}: expected signals of {', '.join(names)}, got "
+                             f"{', '.join(signals) or 'none'}")
+        consts = dict(self._consts)
+        lines = _decoder_lines(self._msg, self._rx_bounds, consts, returns=signals)
+        exec(_compile("\n".join(lines) + "\n", f"<tuple codec of DBC message {self.name}>"), consts)
+        return consts["decode"]
 
     def crc_ok(self, data: bytes | bytearray) -> bool:
         """``check_profile2_crc(data, data_id)`` for an 8-byte payload."""
@@ -188,19 +221,27 @@ def _compile(source: str, filename: str) -> Any:
     return compile(source, filename, "exec")
 
 
-def _encoder_lines(msg: Any, crc_signal: str, counter_signal: str, consts: dict[str, Any]) -> list[str]:
+def _encoder_lines(msg: Any, crc_signal: str, counter_signal: str, consts: dict[str, Any],
+                   args: tuple[str, ...] | None = None) -> list[str]:
+    """``encode(values, counter)``, or with ``args`` (signal names) ``encode(counter, a0, a1, ...)``."""
     n_values = sum(1 for s in msg.signals if s.name not in (crc_signal, counter_signal))
     crc = next(s for s in msg.signals if s.name == crc_signal)
     crc_raw = crc.conversion.numeric_scaled_to_raw(0)  # the CRC signal is encoded as 0 (checked encodable)
-    out = ["def encode(values, counter):", "    try:", f"        if len(values) != {n_values}:",
-           "            return None", "        get = values.get",
-           f"        w = {(crc_raw & ((1 << crc.length) - 1)) << crc.start}"]
+    if args is None:
+        out = ["def encode(values, counter):", "    try:", f"        if len(values) != {n_values}:",
+               "            return None", "        get = values.get"]
+    else:
+        out = [f"def encode(counter{''.join(f', a{k}' for k in range(len(args)))}):", "    try:"]
+    out.append(f"        w = {(crc_raw & ((1 << crc.length) - 1)) << crc.start}")
     for i, sig in enumerate(msg.signals):
         if sig.name == crc_signal:
             continue
         conv = plain_conversion(sig.conversion)
         scale, offset = _const(consts, f"_s{i}", conv.scale), _const(consts, f"_o{i}", conv.offset)
-        src = "counter" if sig.name == counter_signal else f"get({sig.name!r})"
+        if sig.name == counter_signal:
+            src = "counter"
+        else:
+            src = f"get({sig.name!r})" if args is None else f"a{args.index(sig.name)}"
         out += [f"        v = {src}",
                 "        if v.__class__ is not float and v.__class__ is not int"
                 " and not isinstance(v, _NUMBER):",
@@ -236,9 +277,11 @@ def _encoder_lines(msg: Any, crc_signal: str, counter_signal: str, consts: dict[
 
 
 def _decoder_lines(msg: Any, bounds: Mapping[str, tuple[float, float, Any]],
-                   consts: dict[str, Any]) -> list[str]:
+                   consts: dict[str, Any], returns: tuple[str, ...] | None = None) -> list[str]:
+    """``decode(data)`` returning a dict of every signal, or with ``returns`` a tuple of those."""
     out = ["def decode(data):", "    w = _from_bytes(data, 'little')"]
     for i, sig in enumerate(msg.signals):
+        start_line = len(out)
         conv = plain_conversion(sig.conversion)
         mask = (1 << sig.length) - 1
         out.append(f"    v{i} = (w >> {sig.start}) & {mask:#x}" if sig.start else f"    v{i} = w & {mask:#x}")
@@ -248,6 +291,9 @@ def _decoder_lines(msg: Any, bounds: Mapping[str, tuple[float, float, Any]],
             scale, offset = _const(consts, f"_s{i}", conv.scale), _const(consts, f"_o{i}", conv.offset)
             out.append(f"    v{i} = v{i} * {scale} + {offset}")
         lo, hi, choices = bounds.get(sig.name, (-math.inf, math.inf, None))
+        if returns is not None and sig.name not in returns and (lo, hi, choices) == (-math.inf, math.inf, None):
+            del out[start_line:]  # neither returned nor checked (the E2E signals): not decoded at all
+            continue
         # the values are finite (int times a finite scale), so an infinite bound is no test
         tests = []
         if lo != -math.inf:
@@ -260,5 +306,9 @@ def _decoder_lines(msg: Any, bounds: Mapping[str, tuple[float, float, Any]],
                          else f"int(v{i}) not in _rc{i}")
         if tests:
             out += [f"    if {' or '.join(tests)}:", "        return None"]
-    out.append("    return {" + ", ".join(f"{s.name!r}: v{i}" for i, s in enumerate(msg.signals)) + "}")
+    if returns is None:
+        out.append("    return {" + ", ".join(f"{s.name!r}: v{i}" for i, s in enumerate(msg.signals)) + "}")
+    else:
+        index = {s.name: i for i, s in enumerate(msg.signals)}
+        out.append("    return (" + "".join(f"v{index[name]}, " for name in returns) + ")")
     return out

@@ -54,6 +54,7 @@ from controller.link.hostbus_channel import (channel_directory, default_root, pi
                                              private_directory)
 
 log = logging.getLogger(__name__)
+_BUS_LOG = logging.getLogger("can.bus")  # where can.BusABC.recv logs each received frame
 
 GENERATION_FILE = "generation"
 SOCKET_SUFFIX = ".sock"
@@ -123,6 +124,7 @@ class HostBus(can.BusABC):
         self._wait_set: tuple[socket.socket, ...] = ()
         self._own_out: socket.socket | None = None
         self._rr = 0
+        self._direct: socket.socket | None = None  # the only member, read without a poll by the next drain
         self._accept_failed = False
         self._buf = bytearray(_RECV_SIZE)
         self._gen_fd, self._gen_map = self._open_generation()
@@ -295,11 +297,53 @@ class HostBus(can.BusABC):
                     raise can.CanOperationError(f"hostbus: send failed: {err}", err.errno) from err
         self.stats.sent += 1
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """:meth:`can.BusABC.recv`. For ``timeout=0`` (a drain) that method makes exactly one
+        :meth:`_recv_internal` call, then filters and logs: done here without its clock and loop."""
+        if timeout != 0:
+            return super().recv(timeout)
+        msg = self._drain_one()
+        if msg is None or (self._filters is not None and not self._matches_filters(msg)):
+            return None
+        if _BUS_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+            _BUS_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+        return msg
+
+    def _drain_one(self) -> can.Message | None:
+        """``_recv_internal(0)``: a frame that is there now, or ``None``."""
         if self._is_shutdown:
             raise can.CanOperationError("hostbus: receive on a bus that has been shut down")
+        sock = self._direct
+        if sock is not None:
+            # the drain before this one ended empty (as at the start of a controller cycle): a frame of
+            # the only member is probably waiting, and reading it at once saves the poll; nothing
+            # waiting costs a failed read (EAGAIN), then the poll
+            self._direct = None
+            links = self._links
+            if len(links) == 1 and links[0] is sock:
+                msg = self._read_from(sock)
+                if msg is not None:
+                    return msg
+        ready = self._poll.poll(0)
+        if not ready:
+            links = self._links
+            if len(links) == 1:
+                self._direct = links[0]
+            return None
+        msg = self._read_one(ready)
+        if msg is not None:
+            return msg
+        return self._look(0.0, fruitless=1)[0]
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if timeout == 0:
+            return self._drain_one(), False
+        if self._is_shutdown:
+            raise can.CanOperationError("hostbus: receive on a bus that has been shut down")
+        return self._look(timeout)
+
+    def _look(self, timeout: float | None, fruitless: int = 0) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.perf_counter() + timeout
-        fruitless = 0
         while True:
             # poll(0) says which members (or a new connection) have something: one system call, and
             # cheaper than a read that fails with EAGAIN; it cannot wait precisely (whole milliseconds)
@@ -324,6 +368,8 @@ class HostBus(can.BusABC):
             else:
                 left = deadline - time.perf_counter()
                 if left <= 0.0:
+                    if timeout == 0 and len(self._links) == 1:
+                        self._direct = self._links[0]
                     return None, False
             try:
                 select.select(self._wait_set, (), (), left)  # microsecond timeout; poll(0) reads it
@@ -339,6 +385,10 @@ class HostBus(can.BusABC):
             if fd == self._listen.fileno():
                 self._accept()
             return None
+        return self._read_from(sock)
+
+    def _read_from(self, sock: socket.socket) -> can.Message | None:
+        """Read one record from ``sock`` (``None``: nothing there, end of file, or not a frame)."""
         try:
             size = sock.recv_into(self._buf)
         except BlockingIOError:

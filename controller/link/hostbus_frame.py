@@ -47,6 +47,15 @@ REASONS = ("size", "magic", "version", "flags", "length", "id")
 
 def encode(msg: can.Message, sender_id: int, *, fd_allowed: bool) -> bytes:
     """The record of ``msg``. A frame no CAN controller could send is a :class:`can.CanOperationError`."""
+    if not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd):
+        # a classic data frame with a standard ID (every frame of the protocol): no flags to work out
+        n = msg.dlc
+        can_id = msg.arbitration_id
+        if n in CLASSIC_LENGTHS and 0 <= can_id < _ID_LIMIT_STD:
+            try:
+                return _PACKERS[n].pack(MAGIC, VERSION, 0, can_id, n, sender_id, time.time(), msg.data)
+            except struct.error:
+                pass  # data held as a list of ints or another buffer type: the general path below
     n = msg.dlc
     flags = (FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0) \
         | (FLAG_ERROR if msg.is_error_frame else 0)

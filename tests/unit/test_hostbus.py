@@ -554,3 +554,81 @@ def test_a_channel_below_a_file_or_with_a_bad_name_is_named(tmp_path):
     long_dir = tmp_path / ("d" * 100)
     with pytest.raises(can.CanInitializationError, match="AF_UNIX allows 107"):
         can.Bus(interface="hostbus", channel=str(long_dir))
+
+
+# ------------------------------------------------------------------ drains: the per-cycle fast path
+class _CountingPoll:
+    def __init__(self, poll):
+        self._poll, self.calls = poll, 0
+
+    def poll(self, *args):
+        self.calls += 1
+        return self._poll.poll(*args)
+
+
+def _count_polls(bus: HostBus) -> _CountingPoll:
+    counter = _CountingPoll(bus._poll)
+    bus._poll = counter
+    return counter
+
+
+def test_a_drain_after_an_empty_one_reads_the_only_member_without_a_poll_and_loses_nothing(buses):
+    a, b = buses(), buses()
+    assert (a.members, b.members) == (1, 1)
+    assert b.recv(timeout=0.0) is None
+    polls = _count_polls(b)
+    for i in range(3):
+        a.send(msg(0x100 + i, bytes([i])))
+    assert [(m.arbitration_id, bytes(m.data)) for m in drain(b)] == [(0x100 + i, bytes([i])) for i in range(3)]
+    assert polls.calls == 3  # frames 2 and 3, and the empty look at the end; frame 1 read at once
+    assert b.recv(timeout=0.0) is None  # nothing waiting: the direct read fails, the poll says so
+    assert polls.calls == 4 and b.stats.received == 3 and b.stats.malformed == {}
+
+
+def test_garbage_read_directly_is_counted_and_the_frame_behind_it_arrives(buses):
+    a = buses()
+    raw = _raw_peer(a)
+    try:
+        assert a.recv(timeout=0.0) is None  # accepts the peer: its only member
+        for data, _ in GARBAGE:
+            raw.send(data)
+        raw.send(_record())
+        assert [(m.arbitration_id, bytes(m.data)) for m in drain(a)] == [(0x123, b"ok")]
+        expected: dict[str, int] = {}
+        for _, reason in GARBAGE:
+            expected[reason] = expected.get(reason, 0) + 1
+        assert a.stats.malformed == expected and a.members == 1
+    finally:
+        raw.close()
+
+
+def test_a_member_gone_before_a_direct_read_is_dropped_and_the_next_one_heard(buses):
+    a, b = buses(), buses()
+    assert b.recv(timeout=0.0) is None
+    a.send(msg(0x10))
+    a.shutdown()
+    assert [m.arbitration_id for m in drain(b)] == [0x10]  # sent before it left: read
+    assert b.stats.members_gone == 1 and b.members == 0
+    c = buses()
+    c.send(msg(0x20))
+    assert [m.arbitration_id for m in drain(b)] == [0x20]
+
+
+@pytest.mark.parametrize("filters", [None, [{"can_id": 0x120, "can_mask": 0x7F0, "extended": False}]])
+def test_a_drain_returns_and_logs_what_python_cans_recv_returns(buses, caplog, filters):
+    """recv(timeout=0) against can.BusABC.recv itself, frame by frame, filters and receive log included."""
+    tx, ours, ref = buses(), buses(can_filters=filters), buses(can_filters=filters)
+    caplog.set_level(9, logger="can.bus")
+    ids = [0x120, 0x130, 0x12F, 0x125, 0x020, 0x121]
+    for i, can_id in enumerate(ids):
+        tx.send(msg(can_id, bytes([i]), is_extended_id=can_id == 0x125))
+    for _ in range(len(ids) + 2):
+        caplog.clear()
+        got = ours.recv(timeout=0.0)
+        ours_log = [r.getMessage() for r in caplog.records]
+        caplog.clear()
+        want = can.BusABC.recv(ref, timeout=0.0)
+        assert (got is None) == (want is None)
+        if got is not None:
+            assert (got.arbitration_id, bytes(got.data)) == (want.arbitration_id, bytes(want.data))
+            assert ours_log == [r.getMessage() for r in caplog.records] == [f"Received: {got}"]

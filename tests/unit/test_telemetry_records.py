@@ -46,7 +46,9 @@ def test_frame_records_equal_numpy_assignment(tmp_path):
     want = []
     for k in range(700):
         data = bytearray(rng.randrange(256) for _ in range(rng.choice([0, 3, 8, 12])))
-        msg = Msg(rng.choice([0x100, 0x180, 0x7FF]), data)
+        # python-can keeps data as a bytearray; a caller may set bytes, a list or a view
+        kind = rng.choice([bytearray, bytearray, bytes, list, memoryview])
+        msg = Msg(rng.choice([0x100, 0x180, 0x7FF]), kind(data))
         t, rx = k * 1e-4 + rng.random() * 1e-5, rng.random() < 0.5
         run.frame(t, msg, rx=rx)
         d = bytes(data[:8])
