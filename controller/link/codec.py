@@ -391,7 +391,6 @@ class Link:
                 return tuple(rx.values[s] for s in signals)
 
             return read_general
-        crc = comp.crc
         decode = comp.tuple_decoder(signals)
 
         def read(frame: can.Message, now_ns: int) -> tuple | str | None:
@@ -402,12 +401,13 @@ class Link:
                 data = frame.data
                 if len(data) != length or frame.dlc != length:
                     kind = WRONG_LENGTH
-                elif crc(data) != data[0]:
-                    kind = CRC_ERROR
                 else:
-                    values = decode(data)
-                    kind = OUT_OF_RANGE if values is None else VALID
-                    counter = data[1] & 0x0F
+                    values = decode(data)  # the CRC first (False), then the ranges (None)
+                    if values.__class__ is tuple:
+                        kind = VALID
+                        counter = data[1] & 0x0F
+                    else:
+                        kind = OUT_OF_RANGE if values is None else CRC_ERROR
             except Exception:  # noqa: BLE001 - classify() decides (and counts) what raises
                 return None
             stats = self.stats

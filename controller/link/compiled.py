@@ -35,7 +35,7 @@ from typing import Any, Callable, Iterable, Mapping
 from cantools.database.conversion import (BaseConversion, IdentityConversion, LinearConversion,
                                           LinearIntegerConversion, NamedSignalConversion)
 
-from controller.link.e2e_table import FRAME_BYTES, profile2_crc8
+from controller.link.e2e_table import FRAME_BYTES, profile2_crc8, profile2_tables
 
 _KINDS = (IdentityConversion, LinearConversion, LinearIntegerConversion)
 _NUMBER = (int, float)  # what cantools encodes as a number (bool included; str and others are not)
@@ -162,8 +162,10 @@ class CompiledMessage:
         self.name = msg.name
         self.frame_id = msg.frame_id
         self.crc = profile2_crc8(data_id)
+        base, tables = profile2_tables(data_id)
         consts: dict[str, Any] = {"_from_bytes": int.from_bytes, "_NUMBER": _NUMBER,
-                                  "_NOT_ENCODED": _NOT_ENCODED, "_crc": self.crc}
+                                  "_NOT_ENCODED": _NOT_ENCODED, "_e2e_base": base,
+                                  **{f"_e2e_t{i + 1}": t for i, t in enumerate(tables)}}
         enc = _encoder_lines(msg, crc_signal, counter_signal, consts)
         dec = _decoder_lines(msg, {r[0]: r[1:] for r in rx_ranges}, consts)
         self.source = "\n".join(enc + [""] + dec) + "\n"
@@ -195,9 +197,10 @@ class CompiledMessage:
         exec(_compile("\n".join(lines) + "\n", f"<positional codec of DBC message {self.name}>"), consts)
         return consts["encode"]
 
-    def tuple_decoder(self, signals: Iterable[str]) -> Callable[[bytes | bytearray], tuple | None]:
-        """``decode(data) -> tuple | None``: the values of ``signals`` in that order, with every
-        signal checked as :meth:`decode` checks it (``None`` where :meth:`decode` gives ``None``)."""
+    def tuple_decoder(self, signals: Iterable[str]) -> Callable[[bytes | bytearray], tuple | bool | None]:
+        """``decode(data) -> tuple | False | None``: first the E2E CRC (``False``: not :meth:`crc_ok`),
+        then the values of ``signals`` in that order, with every signal checked as :meth:`decode`
+        checks it (``None`` where :meth:`decode` gives ``None``); ``data`` must be 8 bytes."""
         signals = tuple(signals)
         names = [s.name for s in self._msg.signals]
         unknown = [s for s in signals if s not in names]
@@ -206,12 +209,17 @@ class CompiledMessage:
                              f"{', '.join(signals) or 'none'}")
         consts = dict(self._consts)
         lines = _decoder_lines(self._msg, self._rx_bounds, consts, returns=signals)
+        lines[1:1] = [f"    if {_CRC_EXPRESSION} != data[0]:", "        return False"]
         exec(_compile("\n".join(lines) + "\n", f"<tuple codec of DBC message {self.name}>"), consts)
         return consts["decode"]
 
     def crc_ok(self, data: bytes | bytearray) -> bool:
         """``check_profile2_crc(data, data_id)`` for an 8-byte payload."""
         return self.crc(data) == data[0]
+
+
+# profile2_crc8 of ``data``, inline (the tables of e2e_table.profile2_tables, bound per message)
+_CRC_EXPRESSION = "(_e2e_base ^ " + " ^ ".join(f"_e2e_t{i}[data[{i}]]" for i in range(1, FRAME_BYTES)) + ")"
 
 
 @functools.lru_cache(maxsize=256)
@@ -271,7 +279,7 @@ def _encoder_lines(msg: Any, crc_signal: str, counter_signal: str, consts: dict[
         out += [f"        if not {rmin} <= r <= {rmax}:", "            return None",
                 f"        w |= {bits} << {sig.start}" if sig.start else f"        w |= {bits}"]
     out += ["    except _NOT_ENCODED:", "        return None",
-            f"    data = bytearray(w.to_bytes({FRAME_BYTES}, 'little'))", "    data[0] = _crc(data)",
+            f"    data = bytearray(w.to_bytes({FRAME_BYTES}, 'little'))", f"    data[0] = {_CRC_EXPRESSION}",
             "    return data"]
     return out
 

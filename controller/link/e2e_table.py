@@ -38,13 +38,18 @@ def _position_tables() -> tuple[tuple[int, ...], ...]:
     return tuple(tables)
 
 
+def profile2_tables(data_id: int) -> tuple[int, tuple[tuple[int, ...], ...]]:
+    """``(base, tables)``: the CRC of an 8-byte payload is ``base ^ tables[0][payload[1]] ^ ... ^
+    tables[6][payload[7]]`` (what :func:`profile2_crc8` computes; code generated from a DBC inlines it)."""
+    if not 0 <= data_id <= 255:
+        raise ValueError(f"expected an E2E data ID in 0..255, got {data_id}")
+    return compute_profile2_crc(bytes(FRAME_BYTES), data_id), _position_tables()
+
+
 def profile2_crc8(data_id: int) -> Callable[[bytes | bytearray], int]:
     """A function ``crc(payload) -> int`` equal to ``compute_profile2_crc(payload, data_id)`` for 8-byte
     payloads (byte 0, the CRC's own place, is ignored as the library ignores it)."""
-    if not 0 <= data_id <= 255:
-        raise ValueError(f"expected an E2E data ID in 0..255, got {data_id}")
-    t1, t2, t3, t4, t5, t6, t7 = _position_tables()
-    base = compute_profile2_crc(bytes(FRAME_BYTES), data_id)
+    base, (t1, t2, t3, t4, t5, t6, t7) = profile2_tables(data_id)
 
     def crc(payload: bytes | bytearray) -> int:
         return (base ^ t1[payload[1]] ^ t2[payload[2]] ^ t3[payload[3]] ^ t4[payload[4]]

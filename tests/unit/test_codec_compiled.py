@@ -422,8 +422,9 @@ def test_an_encoder_sends_what_encode_sends_and_raises_what_it_raises(db, name):
     check()
 
 
-def test_an_encoder_needs_each_value_signal_once():
-    link = Link("RTHS", DB)
+@pytest.mark.parametrize("compiled", [True, False])
+def test_an_encoder_needs_each_value_signal_once(compiled):
+    link = Link("RTHS", DB, compiled=compiled)
     for bad in [("command_mode", "valve_cmd_v"), ("command_mode", "valve_cmd_v", "cycle_count", "cycle_count"),
                 ("command_mode", "valve_cmd_v", "cycle_count", E2E_COUNTER)]:
         with pytest.raises(ValueError, match="expected each of command_mode, valve_cmd_v, cycle_count"):

@@ -606,8 +606,9 @@ def test_a_member_gone_before_a_direct_read_is_dropped_and_the_next_one_heard(bu
     a, b = buses(), buses()
     assert b.recv(timeout=0.0) is None
     a.send(msg(0x10))
+    assert [m.arbitration_id for m in drain(b)] == [0x10]  # read at once, then the empty poll
     a.shutdown()
-    assert [m.arbitration_id for m in drain(b)] == [0x10]  # sent before it left: read
+    assert b.recv(timeout=0.0) is None  # the direct read finds its end of file
     assert b.stats.members_gone == 1 and b.members == 0
     c = buses()
     c.send(msg(0x20))
