@@ -24,10 +24,11 @@ rounding of the sums involved; lockstep results are reproducible bit for bit on 
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,18 @@ def status() -> str:
 
 
 _compiled: dict[tuple[Callable, str], Callable] = {}
+_off_depth = 0
+
+
+@contextlib.contextmanager
+def off() -> Iterator[None]:
+    """Objects built inside run their numpy code (tests compare both paths in one process)."""
+    global _off_depth
+    _off_depth += 1
+    try:
+        yield
+    finally:
+        _off_depth -= 1
 
 
 def kernel(py_func: Callable, signature: str) -> Callable | None:
@@ -73,7 +86,7 @@ def kernel(py_func: Callable, signature: str) -> Callable | None:
     Compiled once per process and signature; numba's cache makes later processes load it instead
     of compiling (the first ever call compiles, a few seconds)."""
     nb = _numba()
-    if nb is None:
+    if nb is None or _off_depth:
         return None
     key = (py_func, signature)
     fn = _compiled.get(key)

@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
+from controller import jit
+from controller.compensation import _osi_kernels as kern
 from controller.compensation._discrete import SosFilter
 from controller.compensation.base import Compensator, _InputGuard
 from controller.errors import ConfigError
@@ -197,6 +199,15 @@ class OnlineSystemIdentification(Compensator):
         self._gain_vec = np.zeros(self._npar)
         self._tmp = np.zeros((self._npar, self._npar))
         self._phi_upd = np.zeros(self._npar)
+        # flat views for the compiled kernels (None: the numpy code runs, controller/jit.py)
+        self._theta_f = self._theta.reshape(-1)
+        self._theta_prev_f = self._theta_prev.reshape(-1)
+        self._theta_blend_f = self._theta_blend.reshape(-1)
+        self._dtheta_f = self._dtheta.reshape(-1)
+        self._k_update = jit.kernel(kern.update, kern.UPDATE_SIGNATURE)
+        self._k_predict = jit.kernel(kern.predict, kern.PREDICT_SIGNATURE)
+        self._k_store = jit.kernel(kern.store, kern.STORE_SIGNATURE)
+        self._k_figures = jit.kernel(kern.figures, kern.FIGURES_SIGNATURE)
         self._a_h = min(1.0, self.dt_s / p.health_window_s)
         self._peak_decay = math.exp(-self.dt_s / 1.0)
         self._ramp_step = min(1.0, self.dt_s / p.fallback_ramp_s)
@@ -288,12 +299,15 @@ class OnlineSystemIdentification(Compensator):
         jj = n % K
         if jj == 0 and n > 0:
             self._update(pos, e, n)
-        # ---- Eq. (4): blended theta, one increment per sub-step (exact at jj = K-1 -> next update)
-        self._theta_blend += self._dtheta
-
-        # ---- Eq. (5)-(6): du(n) = phi(n)^T theta
-        phi = hist[pos - self._nu * K: pos - K + 1: K]
-        du_model = self._A * float(np.vdot(phi, self._theta_blend))
+        predict = self._k_predict
+        if predict is not None:  # Eqs. (4)-(6) compiled
+            du_model = self._A * predict(hist, pos, self._nu, K, self._theta_blend_f, self._dtheta_f)
+        else:
+            # ---- Eq. (4): blended theta, one increment per sub-step (exact at jj = K-1 -> next update)
+            self._theta_blend += self._dtheta
+            # ---- Eq. (5)-(6): du(n) = phi(n)^T theta
+            phi = hist[pos - self._nu * K: pos - K + 1: K]
+            du_model = self._A * float(np.vdot(phi, self._theta_blend))
         if not math.isfinite(du_model):
             du_model = 0.0
             self._enter_fallback(immediate=True)
@@ -322,10 +336,13 @@ class OnlineSystemIdentification(Compensator):
 
         # ---- store row n (the applied du)
         row0, row1, row2 = -du / self._A, v * self._vscale, e / self._A
-        i2 = pos - L
-        hist[pos, 0] = hist[i2, 0] = row0
-        hist[pos, 1] = hist[i2, 1] = row1
-        hist[pos, 2] = hist[i2, 2] = row2
+        if self._k_store is not None:
+            self._k_store(hist, pos, L, row0, row1, row2)
+        else:
+            i2 = pos - L
+            hist[pos, 0] = hist[i2, 0] = row0
+            hist[pos, 1] = hist[i2, 1] = row1
+            hist[pos, 2] = hist[i2, 2] = row2
         self._n = n + 1
         out = u_c + du
         return out if math.isfinite(out) else u_c
@@ -347,6 +364,29 @@ class OnlineSystemIdentification(Compensator):
 
     def _update(self, pos: int, e: float, n: int) -> None:
         """Recursive pseudo-linear regression step with target y = Δu(n−D) + e(n), regressor φ(n−D)."""
+        upd = self._k_update
+        if upd is None:
+            self._update_numpy(pos, e, n)
+            return
+        p = self.params
+        outcome = upd(self._hist, pos, self._D, self._nu, self._K, e / self._A, self._vscale, self._floor2,
+                      self._lam, p.gate_vel_m_per_s, self._peak_m, p.gate_disp_m,
+                      self._state == _ENGAGED and n >= self._skip_until, self._trace_max, p.theta_max,
+                      self._P, self._theta_f, self._theta_prev_f, self._theta_blend_f, self._dtheta_f,
+                      self._phi_upd, self._Pphi)
+        self._gated = 1.0 if outcome == kern.GATED else 0.0
+        if outcome == kern.BAD_EQUATION:
+            self._enter_fallback(immediate=True)
+            return
+        if outcome != kern.GATED:
+            self._updates += 1
+        if outcome == kern.FALLBACK:
+            self._enter_fallback(immediate=False)
+        elif outcome == kern.FALLBACK_NOW:
+            self._enter_fallback(immediate=True)
+
+    def _update_numpy(self, pos: int, e: float, n: int) -> None:
+        """:meth:`_update` in numpy (RTHS_JIT=0, no numba): the reference of the compiled kernel."""
         p = self.params
         K, nu = self._K, self._nu
         hist = self._hist
@@ -416,9 +456,12 @@ class OnlineSystemIdentification(Compensator):
         # not every cycle (this is called once per cycle for telemetry).
         if getattr(self, "_diag_at", None) != (self._updates, self._fallbacks):
             self._diag_at = (self._updates, self._fallbacks)
-            th_norm = float(np.linalg.norm(self._theta))
-            tr = float(np.trace(self._P))
-            self._diag_cache = (th_norm, tr, self.estimated_delay_s())
+            if self._k_figures is not None:
+                self._diag_cache = self._k_figures(self._theta_f, self._P, self._nu, self._K, self.dt_s)
+            else:
+                th_norm = float(np.linalg.norm(self._theta))
+                tr = float(np.trace(self._P))
+                self._diag_cache = (th_norm, tr, self.estimated_delay_s())
         th_norm, tr, est_delay = self._diag_cache
         return {
             "delta_u_m": self._du,

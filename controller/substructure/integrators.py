@@ -19,7 +19,9 @@ import math
 import numpy as np
 import scipy.linalg
 
+from controller import jit
 from controller.errors import ConfigError
+from controller.substructure import _cr_kernel
 from controller.substructure.models import LinearModel
 
 __all__ = ["CentralDifference", "ChenRicles", "INTEGRATORS", "make_integrator", "max_frequency_rad_s"]
@@ -102,6 +104,11 @@ class ChenRicles(_Explicit):
         self._h_alpha = h * alpha          # Δt α1
         self._h2_alpha = h * h * alpha     # Δt² α2
         self._vel_start = np.zeros(self.n_dof)
+        self._kernel = jit.kernel(_cr_kernel.complete_step, _cr_kernel.SIGNATURE)
+        if self._kernel is not None:  # its signature: C-contiguous, writable float64 (the model's are read-only)
+            m = model
+            self._kernel_mats = tuple(np.array(a, dtype=float, order="C") for a in (  # writable copies
+                m.stiffness_n_per_m, m.damping_n_s_per_m, self._m_inv, self._h_alpha, self._h2_alpha))
         self.reset()
 
     def reset(self, disp_m=None, vel_m_per_s=None) -> None:
@@ -119,6 +126,18 @@ class ChenRicles(_Explicit):
         ``force_n`` (length ``n_dof``) = external load at that time minus the measured restoring
         force vector there. Computes ``a_i = M⁻¹(f_i − C v_i − K x_i)`` and then ``x_{i+1}``, ``v_{i+1}``.
         """
+        if self._kernel is not None:
+            if not (type(force_n) is np.ndarray and force_n.dtype == np.float64 and force_n.flags.c_contiguous):
+                force_n = np.ascontiguousarray(force_n, dtype=float)  # the kernel's signature
+            self._kernel(*self._kernel_mats, self.dt_s, force_n, self.disp_m, self.vel_m_per_s,
+                         self.acc_m_per_s2, self.disp_next_m, self._vel_next, self._vel_start,
+                         self.step_index < 0)
+            self.step_index += 1
+            return
+        self._complete_step_numpy(force_n)
+
+    def _complete_step_numpy(self, force_n: np.ndarray) -> None:
+        """:meth:`complete_step` in numpy (RTHS_JIT=0, no numba): the reference of the compiled kernel."""
         m = self.model
         self.disp_m[:] = self.disp_next_m
         self.vel_m_per_s[:] = self._vel_next
