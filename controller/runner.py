@@ -10,7 +10,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from controller import tomlconfig
+from controller import jit, tomlconfig
 from controller.errors import ConfigError
 from controller.link import bus as busmod
 from controller.link.codec import Link, load_database
@@ -133,7 +133,8 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
                     cfg.output.chunk_cycles)
     run.write_text("config.toml", tomlconfig.dumps(cfg))
     meta = {"test": cfg.test.name, "bus": bus_spec.describe(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "start_wall_time": time.time(), "python": platform.python_version(), "host": platform.node()}
+            "start_wall_time": time.time(), "python": platform.python_version(), "host": platform.node(),
+            "numerical_kernels": jit.status()}
     if machine is None and cfg.test.clock == "realtime":
         from controller.machine_probe import MachineCheck
         from controller.machine import read_facts
