@@ -10,14 +10,15 @@ from __future__ import annotations
 import numpy as np
 
 
-def complete_step(stiffness: np.ndarray, damping: np.ndarray, m_inv: np.ndarray, h_alpha: np.ndarray,
-                  h2_alpha: np.ndarray, dt_s: float, force: np.ndarray, disp: np.ndarray, vel: np.ndarray,
-                  acc: np.ndarray, disp_next: np.ndarray, vel_next: np.ndarray, vel_start: np.ndarray,
-                  first: bool) -> None:
+def complete_step(mats: np.ndarray, dt_s: float, force: np.ndarray, state: np.ndarray, first: bool) -> None:
     """a_i = M⁻¹(f_i − C v_i − K x_i);  x_{i+1} = x_i + Δt v_i + Δt² α a_i;  v_{i+1} = v_i + Δt α a_i.
 
+    ``mats`` = [K, C, M⁻¹, Δt α, Δt² α] (5, n, n); ``state`` rows = [x_i, v_i, a_i, x_{i+1}, v_{i+1},
+    v0'] (6, n), the integrator's arrays (one array: fewer arguments to pass per call).
     ``first``: step 0, where a non-zero a_0 (a start from non-rest conditions) uses the corrected
-    velocity v0' = v0 + Δt(I/2 − α) a0 (see ChenRicles); ``vel_start`` is its scratch."""
+    velocity v0' = v0 + Δt(I/2 − α) a0 (see ChenRicles)."""
+    stiffness, damping, m_inv, h_alpha, h2_alpha = mats[0], mats[1], mats[2], mats[3], mats[4]
+    disp, vel, acc, disp_next, vel_next, vel_start = state[0], state[1], state[2], state[3], state[4], state[5]
     n = disp.shape[0]
     for i in range(n):
         disp[i] = disp_next[i]
@@ -56,6 +57,4 @@ def complete_step(stiffness: np.ndarray, damping: np.ndarray, m_inv: np.ndarray,
         vel_next[i] = v[i] + ha
 
 
-SIGNATURE = ("void(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64,"
-             " float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[::1],"
-             " boolean)")
+SIGNATURE = "void(float64[:, :, ::1], float64, float64[::1], float64[:, ::1], boolean)"

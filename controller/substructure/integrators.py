@@ -103,18 +103,19 @@ class ChenRicles(_Explicit):
                                       + h * h * d.stiffness_n_per_m, d.mass_kg)
         self._h_alpha = h * alpha          # Δt α1
         self._h2_alpha = h * h * alpha     # Δt² α2
-        self._vel_start = np.zeros(self.n_dof)
+        # the state as rows of one array, so the compiled step takes it as one argument
+        self._state = np.zeros((6, self.n_dof))
+        (self.disp_m, self.vel_m_per_s, self.acc_m_per_s2, self.disp_next_m, self._vel_next,
+         self._vel_start) = self._state
         self._kernel = jit.kernel(_cr_kernel.complete_step, _cr_kernel.SIGNATURE)
-        if self._kernel is not None:  # its signature: C-contiguous, writable float64 (the model's are read-only)
-            m = model
-            self._kernel_mats = tuple(np.array(a, dtype=float, order="C") for a in (  # writable copies
-                m.stiffness_n_per_m, m.damping_n_s_per_m, self._m_inv, self._h_alpha, self._h2_alpha))
+        self._kernel_mats = np.array([model.stiffness_n_per_m, model.damping_n_s_per_m, self._m_inv,
+                                      self._h_alpha, self._h2_alpha], dtype=float)
         self.reset()
 
     def reset(self, disp_m=None, vel_m_per_s=None) -> None:
         """Back to the state before step 0: ``disp_next_m = x0`` (default: at rest)."""
         self.disp_next_m[:] = self._check_ic(disp_m, "disp_m")
-        self._vel_next = self._check_ic(vel_m_per_s, "vel_m_per_s")
+        self._vel_next[:] = self._check_ic(vel_m_per_s, "vel_m_per_s")
         self.disp_m[:] = self.disp_next_m
         self.vel_m_per_s[:] = self._vel_next
         self.acc_m_per_s2[:] = 0.0
@@ -129,9 +130,7 @@ class ChenRicles(_Explicit):
         if self._kernel is not None:
             if not (type(force_n) is np.ndarray and force_n.dtype == np.float64 and force_n.flags.c_contiguous):
                 force_n = np.ascontiguousarray(force_n, dtype=float)  # the kernel's signature
-            self._kernel(*self._kernel_mats, self.dt_s, force_n, self.disp_m, self.vel_m_per_s,
-                         self.acc_m_per_s2, self.disp_next_m, self._vel_next, self._vel_start,
-                         self.step_index < 0)
+            self._kernel(self._kernel_mats, self.dt_s, force_n, self._state, self.step_index < 0)
             self.step_index += 1
             return
         self._complete_step_numpy(force_n)
