@@ -17,19 +17,26 @@ from dataclasses import asdict, dataclass
 log = logging.getLogger(__name__)
 
 
-SPIN_MARGIN_S = 200e-6
-SPIN_SHARE_MAX = 0.25
+SPIN_SHARE = 0.65
+MIN_SLEEP_SHARE = 0.10
+WAKE_SLACK_S = 100e-6
 
 
 def default_spin_margin_s(period_s: float) -> float:
-    """200 us, but never more than a quarter of the period.
+    """The last 65 % of each period is spun (650 us at 1 kHz).
 
-    The spin burns the CPU: under SCHED_FIFO the kernel throttles a CPU whose real-time tasks use
-    more than sched_rt_runtime_us per sched_rt_period_us (95 % by default). At 1 kHz the spin is
-    20 % of the CPU; at 2 kHz 200 us would already be 40 % before any work, so the margin shrinks
-    with the period (125 us at 2 kHz) and the spin stays at most 25 % of the loop's CPU.
+    Why so long: on the project's VM a cycle that starts after a sleep runs 1.3-1.5x slower than one
+    that starts after a spin (the CPU's caches and the hypervisor's view of the vCPU go cold while it
+    sleeps). With the machine probe (`rths check`, the demo's OSI work, 5 interleaved repeats of 3 s)
+    the compute p50 medians were 152 / 118 / 111 us at 200 / 450 / 650 us of spin (docs/machine.md).
+
+    What bounds it: under SCHED_FIFO the kernel throttles a CPU whose real-time tasks use more than
+    sched_rt_runtime_us per sched_rt_period_us (95 % by default). The clock therefore sleeps at least
+    MIN_SLEEP_SHARE of every period that leaves room for it (:meth:`DeadlineClock.wait`), so the
+    loop's CPU share stays at or below 90 % whatever the compute time, and the controller's CPU is
+    its own (docs/machine.md, "Real-time placement").
     """
-    return min(SPIN_MARGIN_S, SPIN_SHARE_MAX * period_s)
+    return SPIN_SHARE * period_s
 
 
 class DeadlineClock:
@@ -47,6 +54,9 @@ class DeadlineClock:
         if spin_margin_s is None:
             spin_margin_s = default_spin_margin_s(period_s)
         self.spin_margin_ns = int(spin_margin_s * 1e9)
+        # a long cycle still sleeps this long (RT throttling), if that leaves WAKE_SLACK to the deadline
+        self.min_sleep_ns = min(int(MIN_SLEEP_SHARE * self.period_ns), max(0, self.period_ns - self.spin_margin_ns))
+        self._sleep_floor_ns = self.min_sleep_ns + int(WAKE_SLACK_S * 1e9)
         self._clock = clock_ns
         self.next_ns = clock_ns() + self.period_ns
         self.skipped = 0
@@ -60,6 +70,8 @@ class DeadlineClock:
         deadline = self.next_ns
         now = self._clock()
         remaining = deadline - now - self.spin_margin_ns
+        if remaining < self.min_sleep_ns and deadline - now >= self._sleep_floor_ns:
+            remaining = self.min_sleep_ns  # a long cycle: spin less rather than use the whole period
         if remaining > 0:
             time.sleep(remaining * 1e-9)
         while True:

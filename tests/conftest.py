@@ -87,3 +87,22 @@ def wait_ready(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
             if "ready" in line:
                 return line
     raise AssertionError("no 'ready' line in time")
+
+
+def wait_running(proc: subprocess.Popen, out_dir: Path, *, then_s: float = 0.0, timeout_s: float = 90.0) -> None:
+    """Wait until a controller writing its run folder under ``out_dir`` records the RUNNING state, then
+    ``then_s`` more. A fixed sleep is not enough on a slow, shared machine: the start-up (imports, the
+    compiled kernels, arming) took 2-6 s there, and a test that kills the rig "inside RUNNING" must
+    not kill it while the controller is still connecting."""
+    from controller.telemetry import read_events
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"controller exited ({proc.returncode}) before RUNNING: {proc.stderr.read()[-2000:]}")
+        for events in Path(out_dir).glob("*/events.jsonl"):
+            if any(e.get("kind") == "state" and e.get("state") == "RUNNING" for e in read_events(events.parent)):
+                time.sleep(then_s)
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"no RUNNING state under {out_dir} within {timeout_s:g} s")

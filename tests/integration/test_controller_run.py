@@ -14,7 +14,7 @@ import pytest
 from controller.safety import STATE_CODE
 from controller.telemetry import read_events, read_telemetry
 from controller.testdef import SafetySection
-from tests.conftest import REPO, program, start, wait_ready
+from tests.conftest import REPO, program, start, wait_ready, wait_running
 
 pytestmark = pytest.mark.integration
 
@@ -83,7 +83,7 @@ def test_rig_killed_mid_run_aborts_within_5_cycles(hub_port, tmp_path):
     ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--json", "--no-report",
                 "--set", f"safety.feedback_timeout_cycles={default}")
     try:
-        time.sleep(4.0)  # well inside RUNNING (0.5 s ramp-in, 8 s sine)
+        wait_running(ctl, tmp_path, then_s=2.0)  # well inside RUNNING (0.5 s ramp-in, 8 s sine)
         rig.kill()
         rig.wait()
         out, err = ctl.communicate(timeout=60)
@@ -119,7 +119,7 @@ def test_controller_stalled_trips_rig_watchdog_and_aborts_after_sigcont(hub_port
     ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--json", "--no-report",
                 *RELAXED)
     try:
-        time.sleep(4.0)
+        wait_running(ctl, tmp_path, then_s=1.5)
         ctl.send_signal(signal.SIGSTOP)
         time.sleep(0.3)  # >> the rig's 20 ms watchdog
         ctl.send_signal(signal.SIGCONT)
@@ -161,7 +161,7 @@ def test_sigkill_leaves_telemetry_up_to_one_second_before(hub_port, tmp_path):
     ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--no-report",
                 "--json", *RELAXED)
     try:
-        time.sleep(5.0)
+        wait_running(ctl, tmp_path, then_s=2.5)
         t_kill = time.time()
         ctl.kill()
         ctl.wait()
@@ -180,7 +180,7 @@ def test_report_rebuilds_a_killed_run(hub_port, tmp_path):
     rig = _rig()
     ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--no-report", *RELAXED)
     try:
-        time.sleep(4.0)
+        wait_running(ctl, tmp_path, then_s=1.5)
         ctl.kill()
         ctl.wait()
     finally:

@@ -290,11 +290,46 @@ def test_calibration_loop_runs_at_module_level():
 
 # ------------------------------------------------------------------------------------ placement
 
-def test_spin_margin_is_at_most_a_quarter_period():
-    assert timing.DeadlineClock(1e-3).spin_margin_ns == 200_000
-    assert timing.DeadlineClock(0.5e-3).spin_margin_ns == 125_000
-    assert timing.DeadlineClock(1e-4).spin_margin_ns == 25_000
+def test_spin_margin_is_65_percent_of_the_period():
+    assert timing.DeadlineClock(1e-3).spin_margin_ns == 650_000
+    assert timing.DeadlineClock(0.5e-3).spin_margin_ns == 325_000
     assert timing.DeadlineClock(1e-3, spin_margin_s=50e-6).spin_margin_ns == 50_000
+
+
+class _FakeTime:
+    """A clock that only sleeping and spinning advance (spinning by 1 us per reading)."""
+
+    def __init__(self):
+        self.now_ns = 0
+        self.slept_ns: list[int] = []
+
+    def clock(self) -> int:
+        self.now_ns += 1_000
+        return self.now_ns
+
+    def sleep(self, s: float) -> None:
+        self.slept_ns.append(int(round(s * 1e9)))
+        self.now_ns += int(round(s * 1e9))
+
+
+@pytest.mark.parametrize("compute_us, expect_sleep_us", [
+    (200, 150),   # a normal cycle: sleep until the last 650 us
+    (300, 100),   # 700 us left: the spin would use all of them, the minimum sleep (10 %) is kept
+    (700, 100),   # 300 us left: still room for 100 us asleep and 100 us of wake-up slack
+    (850, None),  # 150 us left: sleeping would wake up late, spin instead
+])
+def test_clock_sleeps_at_least_a_tenth_of_the_period_when_there_is_room(monkeypatch, compute_us, expect_sleep_us):
+    fake = _FakeTime()
+    monkeypatch.setattr(timing.time, "sleep", fake.sleep)
+    clock = timing.DeadlineClock(1e-3, clock_ns=fake.clock)
+    clock.start()
+    fake.now_ns += compute_us * 1000 - 1000  # the cycle's work (the reading in wait() adds 1 us)
+    late_ns = clock.wait()
+    if expect_sleep_us is None:
+        assert fake.slept_ns == []
+    else:
+        assert len(fake.slept_ns) == 1 and abs(fake.slept_ns[0] - expect_sleep_us * 1000) <= 1000
+    assert 0 <= late_ns <= 1000  # the spin ends at the deadline
 
 
 def test_controller_and_rig_default_to_different_cpus():
