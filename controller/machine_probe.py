@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from controller import jit
 from controller import machine as mc
 from controller import machine_verdict as mv
 from controller.errors import ConfigError
@@ -167,6 +168,7 @@ class MachineCheck:
     def lines(self) -> list[str]:
         """What ``rths check`` and ``rths demo`` print."""
         out = mc.format_facts(self.facts)
+        out.append(f"numerical kernels: {jit.status()}")
         if self.calibration:
             out.append(mc.calibration_line(self.calibration))
         if self.probe:
