@@ -44,6 +44,12 @@ COMMANDER = r'''
 import json, math, os, sys, time
 from controller.link import hub
 from controller.link.codec import Link
+from controller.timing import enter_realtime
+
+# at the controller's real-time priority where permitted (as `rths run` is): a normal-priority
+# script was descheduled past the rig's 100 ms watchdog under load, and the watchdog test then saw
+# a FAULT before the last command
+enter_realtime(role="controller")
 
 mode, seconds, amp_v, freq_hz = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 bus = hub.connect(int(os.environ["RTHS_HUB_PORT"]))
