@@ -276,12 +276,35 @@ def _encoder_lines(msg: Any, crc_signal: str, counter_signal: str, consts: dict[
         rmin, rmax = raw_range(sig)
         mask = (1 << sig.length) - 1
         bits = f"(r & {mask:#x})" if sig.is_signed else "r"
-        out += [f"        if not {rmin} <= r <= {rmax}:", "            return None",
-                f"        w |= {bits} << {sig.start}" if sig.start else f"        w |= {bits}"]
+        if not _raw_always_fits(sig, conv):
+            out += [f"        if not {rmin} <= r <= {rmax}:", "            return None"]
+        out.append(f"        w |= {bits} << {sig.start}" if sig.start else f"        w |= {bits}")
     out += ["    except _NOT_ENCODED:", "        return None",
             f"    data = bytearray(w.to_bytes({FRAME_BYTES}, 'little'))", f"    data[0] = {_CRC_EXPRESSION}",
             "    return data"]
     return out
+
+
+def _raw_always_fits(sig: Any, conv: BaseConversion) -> bool:
+    """True if every value that passes the strict range test has a raw value inside the signal's bits,
+    so that the encoder needs no raw check. The physical -> raw map (IEEE subtraction and division, then
+    ``round``) is monotonic, so the raw values of the two extreme values that pass bound all the others;
+    value-table entries pass whatever their value and must fit themselves. Where that argument needs
+    exact floats (physical or raw values beyond 2**52) or a bound is missing, the check stays."""
+    if sig.minimum is None or sig.maximum is None:
+        return False
+    slack = abs(sig.conversion.scale) * 1e-6
+    ends = (sig.minimum - slack, sig.maximum + slack)
+    if not all(math.isfinite(v) and abs(v) < 2 ** 52 for v in ends):
+        return False
+    try:
+        raws = [conv.numeric_scaled_to_raw(v) for v in ends]
+    except (ValueError, OverflowError, ZeroDivisionError):
+        return False
+    rmin, rmax = raw_range(sig)
+    choices = sig.conversion.choices or {}
+    return all(rmin <= r <= rmax and abs(r) < 2 ** 52 for r in raws) and \
+        all(isinstance(k, int) and rmin <= k <= rmax for k in choices)
 
 
 def _decoder_lines(msg: Any, bounds: Mapping[str, tuple[float, float, Any]],
