@@ -26,7 +26,9 @@ that finds it refusing connections once its process is gone.
 
 ``recv`` asks a ``poll`` set with timeout 0 which connections have something (cheaper than a read that
 fails with ``EAGAIN``) and waits, if it must, in ``select`` (microseconds; ``poll``, ``epoll`` and socket
-timeouts round up to whole milliseconds in CPython 3.11). A malformed record is counted in
+timeouts round up to whole milliseconds in CPython 3.11). A drain (``timeout=0``) after an empty one, with
+one other member, reads that member first without the poll: a controller cycle's drain is then one read
+and one poll. A malformed record is counted in
 :attr:`HostBus.stats` by reason and dropped, never raised. ``send`` never blocks: a member whose queue
 is full (~278 frames) loses that frame, counted in ``stats.overruns``. Details: docs/hostbus.md.
 """
