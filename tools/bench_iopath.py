@@ -22,10 +22,20 @@ The controller is pinned to the last CPU at SCHED_FIFO 50 and the peer to the fi
 run`` and ``rig-sim run`` do), where permitted. Prints the machine-speed calibration, then per tree the
 median over runs of each path's p50 / p90 / p99 (µs) and the load average. ``--json`` for one run's raw
 percentiles (used by the interleaving driver).
+
+Instruction counts (deterministic, for the pure-Python parts), per path, with ``--inproc``: the same
+loop objects in one process, the peer a second bus member driven by raw socket calls, no sleeps::
+
+    for m in none read send record; do PYTHONHASHSEED=0 valgrind --tool=callgrind \
+        --callgrind-out-file=/dev/null python tools/bench_iopath.py --inproc $m --cycles 2000; done
+
+(``Ir(path) - Ir(none)``) / 2000 is the path's count per cycle. numba's cache does not match valgrind's
+CPU: the first run under valgrind compiles the kernels (its count is not comparable), later runs load them.
 """
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import subprocess
@@ -234,6 +244,8 @@ def inproc(tree: Path, mode: str, cycles: int, timed: bool = False) -> None:
     loop.state = sf.RUNNING
     read, send, record = (mode in (m, "all") for m in ("read", "send", "record"))
     x_m, f_n = 1e-3, 1190.0
+    gc.collect()
+    gc.freeze()  # as the real-time loop does (timing.enter_realtime): collections see only the cycle's objects
     clock_ns = time.perf_counter_ns
     spent = [[], [], []]
     for j in range(cycles):
@@ -303,7 +315,15 @@ def main(argv=None) -> int:
             cmd = [sys.executable, __file__, "--json", "--trees", str(tree), "--cycles", str(args.cycles)]
             if args.no_rt:
                 cmd.append("--no-rt")
-            res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+            for attempt in range(3):  # a loaded machine can keep the peer from starting in time
+                done = subprocess.run(cmd, capture_output=True, text=True)
+                if done.returncode == 0:
+                    break
+                print(f"run {r + 1} {tree} failed (attempt {attempt + 1}): "
+                      f"{(done.stderr.strip().splitlines() or ['?'])[-1]}", flush=True)
+            else:
+                return 1
+            res = json.loads(done.stdout)
             results[str(tree)].append(res)
             print(f"run {r + 1} {tree}: " + ", ".join(f"{p} {res[p]['p50']:.1f}/{res[p]['p99']:.0f}"
                                                       for p in PATHS)
