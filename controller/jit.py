@@ -25,13 +25,19 @@ rounding of the sums involved; lockstep results are reproducible bit for bit on 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.util
 import logging
 import os
+import sys
+import tempfile
+from pathlib import Path
 from typing import Any, Callable
 
 log = logging.getLogger(__name__)
 
 ENV = "RTHS_JIT"
+CACHE_ENV = "RTHS_CACHE_DIR"
 
 
 def requested() -> bool:
@@ -81,3 +87,92 @@ def kernel(py_func: Callable, signature: str) -> Callable | None:
         fn = nb.njit(signature, cache=True, nogil=True, error_model="numpy")(py_func)
         _compiled[key] = fn
     return fn
+
+
+_from_source: dict[tuple[str, str, str], Callable] = {}
+
+
+def cache_dir() -> Path:
+    """Per-user directory of generated kernel sources and their numba cache: ``$RTHS_CACHE_DIR``,
+    else ``$XDG_CACHE_HOME/rths/kernels``, else ``~/.cache/rths/kernels``."""
+    given = os.environ.get(CACHE_ENV)
+    if given:
+        return Path(given)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "rths" / "kernels"
+
+
+def source_kernel(source: str, name: str, signature: str) -> Callable | None:
+    """Function ``name`` of the generated module text ``source``, compiled for ``signature``, or
+    None when compilation is off (the caller then executes ``source`` itself).
+
+    For kernels generated at run time (the rig plant's fused loop, specialised per configuration):
+    numba's on-disk cache needs a source file, so the text is written once to :func:`cache_dir`
+    under a name made of its SHA-256 and imported from there; numba keeps its cache beside it. One
+    configuration then compiles once per machine and numba version, whichever process comes first;
+    another text (another configuration, an edited generator) is another file. The file is created
+    atomically (written aside, then hard-linked into place, which fails if another process was
+    first) and never rewritten, since numba's cache index is keyed by the file's time stamp.
+    Where the directory cannot be written the kernel is compiled without the on-disk cache."""
+    nb = _numba()
+    if nb is None:
+        return None
+    digest = hashlib.sha256(source.encode()).hexdigest()[:24]
+    key = (digest, name, signature)
+    fn = _from_source.get(key)
+    if fn is not None:
+        return fn
+    path = None
+    try:
+        path = _source_file(cache_dir(), f"rths_kernel_{digest}.py", source)
+    except OSError as err:
+        log.warning("kernel cache %s not writable (%s): compiling without the on-disk cache", cache_dir(), err)
+    if path is not None:
+        mod_name = path.stem
+        module = sys.modules.get(mod_name)
+        if module is None:
+            spec = importlib.util.spec_from_file_location(mod_name, path)
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            sys.modules[mod_name] = module
+        py_func = getattr(module, name)
+    else:
+        namespace: dict[str, Any] = {}
+        exec(compile(source, f"<generated kernel {digest}>", "exec"), namespace)  # noqa: S102
+        py_func = namespace[name]
+    fn = nb.njit(signature, cache=path is not None, nogil=True, error_model="numpy")(py_func)
+    _from_source[key] = fn
+    return fn
+
+
+def _source_file(directory: Path, filename: str, source: str) -> Path:
+    """``directory/filename`` holding exactly ``source``, created if absent (safe when several
+    processes do it at once: each writes a private file and links it into place)."""
+    path = directory / filename
+    try:
+        if path.read_text(encoding="utf-8") == source:
+            return path
+        damaged = True  # same name, other text: a truncated or edited file; replace it
+    except FileNotFoundError:
+        damaged = False
+    directory.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".py")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(source)
+            f.flush()
+            os.fsync(f.fileno())
+        if damaged:
+            os.replace(tmp, path)
+        else:
+            try:
+                os.link(tmp, path)
+            except FileExistsError:  # another process was first: its file has the same text
+                pass
+            except OSError:  # a file system without hard links
+                if not path.exists():
+                    os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path

@@ -68,7 +68,11 @@ class HydraulicPlant:
     use_components:
         Integrate through the component methods, stage by stage (the readable reference), instead of
         the fused loop of :mod:`rig_sim.hydraulic_rk4` (the same arithmetic, bit for bit, about twice
-        as fast).
+        as fast as Python, 5–10 times compiled).
+    compiled:
+        The fused loop compiled by numba (``None``: when ``controller.jit`` is on; see
+        :class:`rig_sim.hydraulic_rk4.FusedIntegrator`). Compilation, or loading numba's cached
+        machine code, happens here.
 
     Notes
     -----
@@ -87,7 +91,8 @@ class HydraulicPlant:
     Equations of each block are in the component modules and in ``docs/rig_model.md``.
     """
 
-    def __init__(self, config: RigConfig, seed: int = 0, *, use_components: bool = False):
+    def __init__(self, config: RigConfig, seed: int = 0, *, use_components: bool = False,
+                 compiled: bool | None = None):
         if not isinstance(config, RigConfig):
             raise TypeError(f"expected RigConfig, got {type(config).__name__}")
         config.validate()
@@ -104,7 +109,8 @@ class HydraulicPlant:
         self._time_varying = isinstance(self._spec, StiffnessStepSpecimen)
         self._hysteretic = isinstance(self._spec, BoucWenSpecimen)
         self._return_pa = config.cylinder.return_pressure_pa
-        self._fused = FusedIntegrator(self._ui, self._valve, self._cyl, self._spec, self._xdcr, self._lc, dt)
+        self._fused = FusedIntegrator(self._ui, self._valve, self._cyl, self._spec, self._xdcr, self._lc, dt,
+                                      compiled=compiled)
         self.use_components = bool(use_components)
         self.reset()
 

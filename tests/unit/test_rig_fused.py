@@ -3,7 +3,9 @@
 The reference is ``HydraulicPlant(use_components=True)``, which calls ``UIConverter.step``,
 ``ServoValve.step``/``flows``, ``Cylinder.rates``/``project``, the specimen's ``force_and_rate`` and
 ``SensorChain.filter_step`` for every stage. Equality is exact (``==`` on every float of the state,
-signed zeros included): a speed-up must not change a number.
+signed zeros included): a speed-up must not change a number. Every check runs twice: the generated
+loop executed as Python (``compiled=False``, the ``RTHS_JIT=0`` path) and compiled to machine code
+by numba (``compiled=True``; skipped where numba is off).
 """
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import struct
 
 import pytest
 
-from controller import tomlconfig
+from controller import jit, tomlconfig
 from rig_sim.config import RigConfig, default_rig_config
 from rig_sim.plant import HydraulicPlant
 
@@ -33,6 +35,15 @@ VARIANTS = {
 }
 
 
+BACKENDS = ("python", "compiled")
+
+
+def _compiled(backend: str) -> bool:
+    if backend == "compiled" and not jit.available():
+        pytest.skip(f"numerical kernels are {jit.status()}")
+    return backend == "compiled"
+
+
 def _config(variant: str) -> RigConfig:
     data = tomlconfig.to_mapping(default_rig_config())
     for key, value in VARIANTS[variant].items():
@@ -48,9 +59,11 @@ def _state(p: HydraulicPlant) -> bytes:
     return struct.pack(f"<{len(values)}d", *values) + struct.pack("<q", p._steps)
 
 
-def _pair(variant: str) -> tuple[HydraulicPlant, HydraulicPlant]:
+def _pair(variant: str, backend: str = "python") -> tuple[HydraulicPlant, HydraulicPlant]:
     cfg = _config(variant)
-    return HydraulicPlant(cfg, seed=7), HydraulicPlant(cfg, seed=7, use_components=True)
+    fused = HydraulicPlant(cfg, seed=7, compiled=_compiled(backend))
+    assert fused._fused.compiled is (backend == "compiled")
+    return fused, HydraulicPlant(cfg, seed=7, use_components=True)
 
 
 def _random_state(rng: random.Random, p: HydraulicPlant) -> dict:
@@ -86,10 +99,11 @@ def _apply(p: HydraulicPlant, s: dict) -> None:
     p.set_supply_pressure_pa(s["supply"])
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_fused_steps_equal_component_steps_from_random_states(variant):
+def test_fused_steps_equal_component_steps_from_random_states(variant, backend):
     rng = random.Random(f"fused/{variant}")
-    fused, ref = _pair(variant)
+    fused, ref = _pair(variant, backend)
     compared = 0
     for _ in range(400):
         s = _random_state(rng, fused)
@@ -124,11 +138,12 @@ def _commands(rng: random.Random, n: int) -> list[float]:
     return out[:n]
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_fused_trace_equals_component_trace(variant):
+def test_fused_trace_equals_component_trace(variant, backend):
     """Whole command sequences from rest, including a supply loss, sample by sample."""
     rng = random.Random(f"trace/{variant}")
-    fused, ref = _pair(variant)
+    fused, ref = _pair(variant, backend)
     cmds = _commands(rng, 1500)
     for k, u in enumerate(cmds):
         if k == 1200:
@@ -156,13 +171,14 @@ def test_fused_source_is_specialised_per_configuration():
     assert "q11x * yx" not in default._fused.source and "q11f * yf" in leaky._fused.source
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("variant", ["default", "leaky_overlap_filter2", "leak_only", "return_0"])
-def test_fused_orifice_flows_equal_servo_valve_flows_to_the_sign_of_zero(variant):
+def test_fused_orifice_flows_equal_servo_valve_flows_to_the_sign_of_zero(variant, backend):
     """The flow block alone, where a signed zero that no plant state would show still counts."""
     from rig_sim.hydraulic_rk4 import compile_flows
 
     p, _ = _pair(variant)
-    flows = compile_flows(p._valve)
+    flows = compile_flows(p._valve, compiled=_compiled(backend))
     cyl = p.config.cylinder
     ps0, pr = cyl.supply_pressure_pa, cyl.return_pressure_pa
     rng = random.Random(f"flows/{variant}")
@@ -174,3 +190,21 @@ def test_fused_orifice_flows_equal_servo_valve_flows_to_the_sign_of_zero(variant
         got = flows(xv, pa, pb, ps, pr)
         want = p._valve.flows(xv, pa, pb, ps, pr)
         assert struct.pack("<2d", *got) == struct.pack("<2d", *want), (xv, pa, pb, ps, pr)
+
+
+def test_plant_takes_the_compiled_loop_by_default_and_python_with_rtths_jit_0(monkeypatch):
+    """``compiled=None`` follows controller.jit: numba when it is on, Python with ``RTHS_JIT=0``;
+    asking for the compiled loop where it is off is an error that names the switch."""
+    from controller.errors import ConfigError
+
+    cfg = _config("default")
+    assert HydraulicPlant(cfg)._fused.compiled is jit.available()
+    monkeypatch.setenv(jit.ENV, "0")
+    jit._numba.cache_clear()
+    try:
+        assert HydraulicPlant(cfg)._fused.compiled is False
+        with pytest.raises(ConfigError, match="RTHS_JIT"):
+            HydraulicPlant(cfg, compiled=True)
+    finally:
+        monkeypatch.delenv(jit.ENV)
+        jit._numba.cache_clear()
