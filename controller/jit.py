@@ -130,7 +130,7 @@ def source_kernel(source: str, name: str, signature: str) -> Callable | None:
     if path is not None:
         mod_name = path.stem
         module = sys.modules.get(mod_name)
-        if module is None:
+        if module is None or getattr(module, "__file__", None) != str(path):  # not the one of another cache_dir
             spec = importlib.util.spec_from_file_location(mod_name, path)
             module = importlib.util.module_from_spec(spec)
             spec.loader.exec_module(module)
