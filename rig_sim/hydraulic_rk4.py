@@ -290,8 +290,8 @@ class FusedIntegrator:
     ----------
     ui, valve, cyl, spec, xdcr, lc:
         The plant's component objects. Their coefficients are read once here; their states (current,
-        spool, filter outputs, the stiffness of a stiffness-step specimen) are read at the start and
-        written back at the end of every :meth:`integrate`.
+        spool, filter outputs, the stiffness of a stiffness-step specimen) are the caller's to pass
+        in and write back (:meth:`HydraulicPlant.advance`).
     dt_s:
         Internal step.
     compiled:
@@ -299,14 +299,16 @@ class FusedIntegrator:
         (``RTHS_JIT`` not 0 and numba installed), else run as Python; ``True``: compiled or a
         :class:`ConfigError`; ``False``: Python. Both run the same source and give the same bits
         (tests/unit/test_rig_fused.py); compiling (or loading numba's cached machine code) happens
-        here, never in :meth:`integrate`.
+        here, never in a call of :attr:`kernel`.
 
     Notes
     -----
-    The generated function is pure: ``integrate(c, *STATE, steps, demand_a, supply_pa, return_pa,
-    n) -> (*STATE, steps)`` with ``c`` the coefficients (:data:`COEFFICIENTS`; a tuple for Python, a
-    float64 array for the compiled loop, whose call then passes only floats and ints: no Python
-    object is touched inside it).
+    :attr:`kernel` is the generated function, pure: ``kernel(c, *STATE, steps, demand_a,
+    supply_pa, return_pa, n) -> (*STATE, steps)``, with ``c`` = :attr:`c` (:data:`COEFFICIENTS`)
+    and ``n`` steps with the demand held. Compiled, a call passes only floats and ints and one
+    array and touches no Python object inside (measured here: 3.5 µs for 10 steps; an in-place
+    float64 state array saved 0.9 µs of argument passing per call but cost 1.6 µs to fill from the
+    components' attributes).
     """
 
     def __init__(self, ui: Any, valve: Any, cyl: Any, spec: Any, xdcr: Any, lc: Any, dt_s: float,
@@ -337,23 +339,8 @@ class FusedIntegrator:
         self.coefficients: tuple[float, ...] = tuple(float(v) for v in coef)
         self.kernel, self.compiled = _load(self.source, "integrate", SIGNATURE, compiled,
                                            f"fused RK4 of {type(spec).__name__}")
-        self._c = np.array(self.coefficients) if self.compiled else self.coefficients
-        self._ui, self._valve, self._spec, self._xdcr, self._lc = ui, valve, spec, xdcr, lc
-        self._linear = not hysteretic
-
-    def integrate(self, state: list, demand_a: float, supply_pa: float, return_pa: float, n: int) -> None:
-        """Advance ``state = [x, ẋ, p_A, p_B, z, F_lc, steps]`` in place by ``n`` steps with the
-        demand held; the components' states are read and written back."""
-        ui, valve, spec, xdcr, lc = self._ui, self._valve, self._spec, self._xdcr, self._lc
-        x, v, pa, pb, z, f_lc, steps = state
-        (x, v, pa, pb, z, f_lc, ui.current_a, valve.spool_norm, valve.spool_rate_per_s, xdcr._y, xdcr._yd,
-         lc._y, lc._yd, k_spec, steps) = self.kernel(
-            self._c, x, v, pa, pb, z, f_lc, ui.current_a, valve.spool_norm, valve.spool_rate_per_s,
-            xdcr._y, xdcr._yd, lc._y, lc._yd, spec.stiffness_n_per_m if self._linear else 0.0, steps,
-            demand_a, supply_pa, return_pa, n)
-        if self._linear:  # the stiffness of a linear specimen is its state (a stiffness step changes it)
-            spec.stiffness_n_per_m = k_spec
-        state[:] = (x, v, pa, pb, z, f_lc, steps)
+        self.c = np.array(self.coefficients) if self.compiled else self.coefficients
+        """The coefficients as the kernel takes them (a float64 array compiled, a tuple in Python)."""
 
 
 def _orifice_coefficients(valve: Any) -> tuple[float, ...]:
