@@ -5,7 +5,10 @@ specimen → measurement filters by classical RK4 at 0.1 ms. Calling the compone
 the four stages costs about a dozen Python calls and tuples per step, most of the rig's time. This
 module writes the same arithmetic as one loop over local floats, the four stages unrolled and
 specialised for the plant's configuration (specimen kind, filter orders, valve with or without
-overlap/leakage), compiled once per plant.
+overlap/leakage), generated once per plant: as Python about half the instructions of the component
+calls (371 k against 710 k per 1 ms of rig time, callgrind), compiled to machine code by numba
+through :func:`controller.jit.source_kernel` when numba is on 40 k (each figure with ``advance`` +
+``sample`` around the loop; ``RTHS_JIT=0`` keeps the Python loop).
 
 One set of equations: the component methods (``UIConverter.step``, ``ServoValve.step``/``flows``,
 ``Cylinder.rates``/``project``, the specimens' ``force_and_rate``, ``SensorChain.filter_step``) are
@@ -14,7 +17,14 @@ integrates through them. The generated loop takes every coefficient from the sam
 and performs the same floating-point operations in the same order, so it gives the same bits;
 ``tests/unit/test_rig_fused.py`` checks that on random states and command sequences for every
 specimen kind, filter order and valve variant. Edit a component's equation, then the matching line
-here: that test fails until both agree.
+here: that test fails until both agree. The compiled loop is the same source (numba compiles
+without ``fastmath``, so no reassociation, contraction into FMA or other reordering: IEEE operations
+in source order, ``math.sqrt``/``math.tanh``/``**`` from the same C library as CPython's), and the
+same test checks it against the components for every configuration. Where the Python loop would
+raise (a division by an exactly zero chamber volume, ``**`` overflowing in Bouc–Wen), the compiled
+one gives inf/NaN instead (numba's ``error_model="numpy"``); the rig node turns both into the same
+FAULT (``F_INTERNAL``: an exception in ``advance`` or a non-finite sample), and no finite state
+differs.
 
 The only algebra that differs from a literal transcription is exact (it changes no bit):
 
@@ -33,7 +43,6 @@ Pure numerical core: no I/O.
 """
 from __future__ import annotations
 
-import math
 import textwrap
 from typing import Any, Callable
 
