@@ -16,6 +16,10 @@ Rules:
   real-time cycle.
 * numba is imported only when the first kernel is asked for: ``rths --help`` and the tools that need
   no kernel do not pay its import (~0.7 s here).
+* Kernels generated at run time (the rig plant's fused RK4 loop, one source per plant
+  configuration) go through :func:`source_kernel`: the text is written once to a per-user cache
+  directory under its hash, so that numba's on-disk cache (which needs a source file) works for
+  them too.
 
 A compiled kernel does not give the same bits as the numpy code it replaces: numpy's dot products go
 through OpenBLAS, whose kernels sum in SIMD lanes, the compiled loops sum in index order. Both paths
@@ -24,6 +28,7 @@ rounding of the sums involved; lockstep results are reproducible bit for bit on 
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import importlib.util
@@ -32,7 +37,7 @@ import os
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +76,18 @@ def status() -> str:
 
 
 _compiled: dict[tuple[Callable, str], Callable] = {}
+_off_depth = 0
+
+
+@contextlib.contextmanager
+def off() -> Iterator[None]:
+    """Objects built inside run their numpy code (tests compare both paths in one process)."""
+    global _off_depth
+    _off_depth += 1
+    try:
+        yield
+    finally:
+        _off_depth -= 1
 
 
 def kernel(py_func: Callable, signature: str) -> Callable | None:
@@ -79,7 +96,7 @@ def kernel(py_func: Callable, signature: str) -> Callable | None:
     Compiled once per process and signature; numba's cache makes later processes load it instead
     of compiling (the first ever call compiles, a few seconds)."""
     nb = _numba()
-    if nb is None:
+    if nb is None or _off_depth:
         return None
     key = (py_func, signature)
     fn = _compiled.get(key)
@@ -115,7 +132,7 @@ def source_kernel(source: str, name: str, signature: str) -> Callable | None:
     first) and never rewritten, since numba's cache index is keyed by the file's time stamp.
     Where the directory cannot be written the kernel is compiled without the on-disk cache."""
     nb = _numba()
-    if nb is None:
+    if nb is None or _off_depth:
         return None
     digest = hashlib.sha256(source.encode()).hexdigest()[:24]
     key = (digest, name, signature)
