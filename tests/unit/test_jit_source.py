@@ -123,3 +123,13 @@ def test_rtths_jit_0_gives_no_kernel(cache, monkeypatch):
     finally:
         monkeypatch.delenv(jit.ENV)
         jit._numba.cache_clear()
+
+
+def test_jit_off_gives_no_kernel_and_the_plant_its_python_loop(cache):
+    from rig_sim.config import default_rig_config
+    from rig_sim.plant import HydraulicPlant
+
+    with jit.off():
+        assert jit.source_kernel(SOURCE, "hyp", SIG) is None
+        assert HydraulicPlant(default_rig_config())._fused.compiled is False
+    assert HydraulicPlant(default_rig_config())._fused.compiled is True
