@@ -143,11 +143,12 @@ def source_kernel(source: str, name: str, signature: str) -> Callable | None:
     try:
         path = _source_file(cache_dir(), f"rths_kernel_{digest}.py", source)
     except OSError as err:
-        log.warning("kernel cache %s not writable (%s): compiling without the on-disk cache", cache_dir(), err)
+        log.warning("kernel cache %s not writable (%s): compiling without the on-disk cache",
+                    cache_dir(), err)
     if path is not None:
         mod_name = path.stem
         module = sys.modules.get(mod_name)
-        if module is None or getattr(module, "__file__", None) != str(path):  # not the one of another cache_dir
+        if module is None or getattr(module, "__file__", None) != str(path):  # another cache_dir's
             spec = importlib.util.spec_from_file_location(mod_name, path)
             module = importlib.util.module_from_spec(spec)
             spec.loader.exec_module(module)

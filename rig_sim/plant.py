@@ -174,12 +174,13 @@ class HydraulicPlant:
                 self._integrate_components(valve_v, n)
             else:  # the generated loop (its state passed in and written back: see FusedIntegrator)
                 ui, valve, xdcr, lc, fused = self._ui, self._valve, self._xdcr, self._lc, self._fused
+                k_spec = 0.0 if self._hysteretic else self._spec.stiffness_n_per_m
                 (self._x, self._v, self._pa, self._pb, self._z, self._f_lc, ui.current_a, valve.spool_norm,
-                 valve.spool_rate_per_s, xdcr._y, xdcr._yd, lc._y, lc._yd, k_spec, self._steps) = fused.kernel(
-                    fused.c, self._x, self._v, self._pa, self._pb, self._z, self._f_lc, ui.current_a,
-                    valve.spool_norm, valve.spool_rate_per_s, xdcr._y, xdcr._yd, lc._y, lc._yd,
-                    0.0 if self._hysteretic else self._spec.stiffness_n_per_m, self._steps,
-                    ui.demand_a(valve_v), self._supply_eff_pa, self._return_pa, n)
+                 valve.spool_rate_per_s, xdcr._y, xdcr._yd, lc._y, lc._yd, k_spec, self._steps
+                 ) = fused.kernel(fused.c, self._x, self._v, self._pa, self._pb, self._z, self._f_lc,
+                                  ui.current_a, valve.spool_norm, valve.spool_rate_per_s, xdcr._y, xdcr._yd,
+                                  lc._y, lc._yd, k_spec, self._steps, ui.demand_a(valve_v),
+                                  self._supply_eff_pa, self._return_pa, n)
                 if not self._hysteretic:  # a linear specimen's stiffness is state (a stiffness step)
                     self._spec.stiffness_n_per_m = k_spec
         self._disp_meas = self._xdcr.measure()
