@@ -315,9 +315,10 @@ class FusedIntegrator:
     :attr:`kernel` is the generated function, pure: ``kernel(c, *STATE, steps, demand_a,
     supply_pa, return_pa, n) -> (*STATE, steps)``, with ``c`` = :attr:`c` (:data:`COEFFICIENTS`)
     and ``n`` steps with the demand held. Compiled, a call passes only floats and ints and one
-    array and touches no Python object inside (measured here: 3.5 µs for 10 steps; an in-place
-    float64 state array saved 0.9 µs of argument passing per call but cost 1.6 µs to fill from the
-    components' attributes).
+    array and touches no Python object inside. Measured here (callgrind): 22 k instructions for
+    10 steps, of which 14 k are the call (numba's dispatcher, 20 arguments in, a 15-tuple out;
+    ≈ 1 µs). An in-place float64 state array would pass fewer arguments (0.9 µs less per call in a
+    test kernel) but cost 1.6 µs to fill from the components' attributes.
     """
 
     def __init__(self, ui: Any, valve: Any, cyl: Any, spec: Any, xdcr: Any, lc: Any, dt_s: float,
