@@ -5,7 +5,10 @@ specimen → measurement filters by classical RK4 at 0.1 ms. Calling the compone
 the four stages costs about a dozen Python calls and tuples per step, most of the rig's time. This
 module writes the same arithmetic as one loop over local floats, the four stages unrolled and
 specialised for the plant's configuration (specimen kind, filter orders, valve with or without
-overlap/leakage), compiled once per plant.
+overlap/leakage), generated once per plant: as Python about half the instructions of the component
+calls (371 k against 710 k per 1 ms of rig time, callgrind), compiled to machine code by numba
+through :func:`controller.jit.source_kernel` when numba is on 40 k (each figure with ``advance`` +
+``sample`` around the loop; ``RTHS_JIT=0`` keeps the Python loop).
 
 One set of equations: the component methods (``UIConverter.step``, ``ServoValve.step``/``flows``,
 ``Cylinder.rates``/``project``, the specimens' ``force_and_rate``, ``SensorChain.filter_step``) are
@@ -14,7 +17,14 @@ integrates through them. The generated loop takes every coefficient from the sam
 and performs the same floating-point operations in the same order, so it gives the same bits;
 ``tests/unit/test_rig_fused.py`` checks that on random states and command sequences for every
 specimen kind, filter order and valve variant. Edit a component's equation, then the matching line
-here: that test fails until both agree.
+here: that test fails until both agree. The compiled loop is the same source (numba compiles
+without ``fastmath``, so no reassociation, contraction into FMA or other reordering: IEEE operations
+in source order, ``math.sqrt``/``math.tanh``/``**`` from the same C library as CPython's), and the
+same test checks it against the components for every configuration. Where the Python loop would
+raise (a division by an exactly zero chamber volume, ``**`` overflowing in Bouc–Wen), the compiled
+one gives inf/NaN instead (numba's ``error_model="numpy"``); the rig node turns both into the same
+FAULT (``F_INTERNAL``: an exception in ``advance`` or a non-finite sample), and no finite state
+differs.
 
 The only algebra that differs from a literal transcription is exact (it changes no bit):
 
@@ -33,10 +43,13 @@ Pure numerical core: no I/O.
 """
 from __future__ import annotations
 
-import math
 import textwrap
 from typing import Any, Callable
 
+import numpy as np
+
+from controller import jit
+from controller.errors import ConfigError
 from rig_sim.components.specimen import BoucWenSpecimen, StiffnessStepSpecimen
 
 # Orifice flows (ServoValve.flows) at spool position {xv} and chamber pressures {pa}, {pb}.
@@ -120,24 +133,31 @@ u{c} = g{c} * ({value}) + off{c}
 y{c}, yd{c} = q11{c} * y{c} + q12{c} * yd{c} + r1{c} * u{c}, q21{c} * y{c} + q22{c} * yd{c} + r2{c} * u{c}
 """
 
-_HEAD = """\
-def integrate(state, demand_a, supply_pa, return_pa, n):
-    decay, mean_w, inv_i_rated, p11, p12, p21, p22, g1, g2 = UI_VALVE
-    o, neg_o, leak, dpt2, kv = ORIFICE
-    area, c_visc, fc, inv_vs, inv_m, h, neg_h, cil, cel, beta, v0a, v0b = CYL
-    k_el, k_hys, c_spec, inv_xy, n_bw, n_is_2, g_pos, g_neg, k0, k1, t_step, m_spec = SPEC
-    K_SPEC_START
-    gx, offx, a1x, q11x, q12x, q21x, q22x, r1x, r2x = XDCR
-    gf, offf, a1f, q11f, q12f, q21f, q22f, r1f, r2f = LC
-    yx, ydx, yf, ydf = xdcr._y, xdcr._yd, lc._y, lc._yd
-    dt, h2, h6, inv_dt = STEP
+# Every coefficient, in the order of the loop's first statement (see FusedIntegrator.coefficients).
+COEFFICIENTS = (
+    "decay", "mean_w", "inv_i_rated", "p11", "p12", "p21", "p22", "g1", "g2",  # U/I converter, spool
+    "o", "neg_o", "leak", "dpt2", "kv",  # orifice bridge
+    "area", "c_visc", "fc", "inv_vs", "inv_m", "h", "neg_h", "cil", "cel", "beta", "v0a", "v0b",  # cylinder
+    "k_el", "k_hys", "c_spec", "inv_xy", "n_bw", "g_pos", "g_neg", "k0", "k1", "t_step", "m_spec",  # specimen
+    "gx", "offx", "a1x", "q11x", "q12x", "q21x", "q22x", "r1x", "r2x",  # displacement chain filter
+    "gf", "offf", "a1f", "q11f", "q12f", "q21f", "q22f", "r1f", "r2f",  # load-cell chain filter
+    "dt", "h2", "h6", "inv_dt",  # step
+)
+# The state carried between calls, in and out, in this order (then ``steps``).
+STATE = ("x", "v", "pa", "pb", "z", "f_lc", "cur", "xs", "vs", "yx", "ydx", "yf", "ydf", "k_spec")
+# numba's form of the signature: the coefficients as a float64 array, the state as floats and the
+# step count, the held demand, supply and return pressures and the number of steps.
+SIGNATURE = ("Tuple((" + "float64, " * len(STATE) + "int64))(float64[::1], " + "float64, " * len(STATE)
+             + "int64, float64, float64, float64, int64)")
+
+_HEAD = f"""\
+def integrate(c, {", ".join(STATE)}, steps, demand_a, supply_pa, return_pa, n):
+    ({", ".join(COEFFICIENTS)}) = c
+    n_is_2 = n_bw == 2.0
     sqrt = math.sqrt
     tanh = math.tanh
     ps = supply_pa
     pr = return_pa
-    x, v, pa, pb, z, f_lc, steps = state
-    cur = ui.current_a
-    xs, vs = valve.spool_norm, valve.spool_rate_per_s
     for _ in range(n):
 """
 _STEP_START = """\
@@ -178,12 +198,8 @@ if pa < 0.0:
 if pb < 0.0:
     pb = 0.0
 """
-_TAIL = """\
-    state[:] = (x, v, pa, pb, z, f_lc, steps)
-    ui.current_a = cur
-    valve.spool_norm, valve.spool_rate_per_s = xs, vs
-    xdcr._y, xdcr._yd, lc._y, lc._yd = yx, ydx, yf, ydf
-    K_SPEC_END
+_TAIL = f"""\
+    return {", ".join(STATE)}, steps
 """
 
 
@@ -223,27 +239,57 @@ def generate_source(*, hysteretic: bool, time_varying: bool, sharp_valve: bool, 
     step.append((_FILTER2 if filter_order_x == 2 else _FILTER1).format(c="x", value="0.5 * (x_old + x)"))
     step.append((_FILTER2 if filter_order_f == 2 else _FILTER1).format(c="f", value="0.5 * (f_lc + f_new)"))
     step.append("f_lc = f_new\n")
-    # the stiffness of a linear specimen is its state (a stiffness step changes it)
-    head = _HEAD.replace("K_SPEC_START", "k_spec = 0.0" if hysteretic else "k_spec = spec.stiffness_n_per_m")
-    tail = _TAIL.replace("K_SPEC_END", "pass" if hysteretic else "spec.stiffness_n_per_m = k_spec")
-    return head + textwrap.indent("".join(step), " " * 8) + tail
+    return _HEAD + textwrap.indent("".join(step), " " * 8) + _TAIL
 
 
-def compile_flows(valve: Any) -> Callable[[float, float, float, float, float], tuple[float, float]]:
-    """The orifice-flow block of the generated loop as ``flows(x_v, p_A, p_B, p_s, p_r)``.
+def _module(function_source: str) -> str:
+    """A complete module around one generated function (numba's cache needs it in a file)."""
+    return ('"""Generated by rig_sim.hydraulic_rk4 for one plant configuration: do not edit."""\n'
+            "import math\n\n\n" + function_source)
 
-    Same text as in the loop, so that it can be compared with :meth:`ServoValve.flows` alone
-    (signed zeros included, which no plant state shows)."""
-    sharp = valve._overlap == 0.0 and valve._leak == 0.0
+
+def _load(source: str, name: str, signature: str, compiled: bool | None, what: str) -> tuple[Callable, bool]:
+    """``name`` of the module ``source``: compiled by numba (controller/jit.py) or executed as Python.
+
+    ``compiled`` None takes numba when it is on; True requires it; False never uses it."""
+    fn = None
+    if compiled is not False:
+        fn = jit.source_kernel(source, name, signature)
+        if fn is None and compiled:
+            raise ConfigError(f"expected a compiled {what}, but numerical kernels are {jit.status()}",
+                              key=jit.ENV)
+    if fn is not None:
+        return fn, True
+    namespace: dict[str, Any] = {}
+    exec(compile(source, f"<{what}>", "exec"), namespace)  # noqa: S102
+    return namespace[name], False
+
+
+FLOWS_SIGNATURE = "UniTuple(float64, 2)(float64[::1], float64, float64, float64, float64, float64)"
+
+
+def flows_source(sharp: bool) -> str:
+    """Module text of ``flows(c, x_v, p_A, p_B, p_s, p_r)``: the loop's orifice-flow block alone."""
     body = _FLOWS.format(xv="xv", pa="pa", pb="pb")
     if sharp:
         body = _FLOWS_SHARP.format(xv="xv", pa="pa", pb="pb") + textwrap.indent(body, "    ")
-    src = ("def flows(xv, pa, pb, ps, pr):\n"
-           "    o, neg_o, leak, dpt2, kv = ORIFICE\n    sqrt = math.sqrt\n"
-           + textwrap.indent(body, "    ") + "    return qa, qb\n")
-    namespace: dict[str, Any] = {"math": math, "ORIFICE": _orifice_coefficients(valve)}
-    exec(compile(src, "<fused orifice flows>", "exec"), namespace)  # noqa: S102
-    return namespace["flows"]
+    return _module("def flows(c, xv, pa, pb, ps, pr):\n"
+                   "    o, neg_o, leak, dpt2, kv = c\n    sqrt = math.sqrt\n"
+                   + textwrap.indent(body, "    ") + "    return qa, qb\n")
+
+
+def compile_flows(valve: Any, compiled: bool | None = False
+                  ) -> Callable[[float, float, float, float, float], tuple[float, float]]:
+    """The orifice-flow block of the generated loop as ``flows(x_v, p_A, p_B, p_s, p_r)``.
+
+    Same text as in the loop, so that it can be compared with :meth:`ServoValve.flows` alone
+    (signed zeros included, which no plant state shows), as Python or compiled (``compiled``
+    as for :class:`FusedIntegrator`)."""
+    sharp = valve._overlap == 0.0 and valve._leak == 0.0
+    fn, is_compiled = _load(flows_source(sharp), "flows", FLOWS_SIGNATURE, compiled, "fused orifice flows")
+    coef = _orifice_coefficients(valve)
+    c = np.array(coef) if is_compiled else coef
+    return lambda xv, pa, pb, ps, pr: fn(c, xv, pa, pb, ps, pr)
 
 
 class FusedIntegrator:
@@ -253,42 +299,58 @@ class FusedIntegrator:
     ----------
     ui, valve, cyl, spec, xdcr, lc:
         The plant's component objects. Their coefficients are read once here; their states (current,
-        spool, filter outputs, the stiffness of a stiffness-step specimen) are read at the start and
-        written back at the end of every :meth:`integrate`.
+        spool, filter outputs, the stiffness of a stiffness-step specimen) are the caller's to pass
+        in and write back (:meth:`HydraulicPlant.advance`).
     dt_s:
         Internal step.
+    compiled:
+        ``None`` (default): the loop compiled to machine code by numba when ``controller.jit`` is on
+        (``RTHS_JIT`` not 0 and numba installed), else run as Python; ``True``: compiled or a
+        :class:`ConfigError`; ``False``: Python. Both run the same source and give the same bits
+        (tests/unit/test_rig_fused.py); compiling (or loading numba's cached machine code) happens
+        here, never in a call of :attr:`kernel`.
+
+    Notes
+    -----
+    :attr:`kernel` is the generated function, pure: ``kernel(c, *STATE, steps, demand_a,
+    supply_pa, return_pa, n) -> (*STATE, steps)``, with ``c`` = :attr:`c` (:data:`COEFFICIENTS`)
+    and ``n`` steps with the demand held. Compiled, a call passes only floats and ints and one
+    array and touches no Python object inside. Measured here (callgrind): 22 k instructions for
+    10 steps, of which 14 k are the call (numba's dispatcher, 20 arguments in, a 15-tuple out;
+    ≈ 1 µs). An in-place float64 state array would pass fewer arguments (0.9 µs less per call in a
+    test kernel) but cost 1.6 µs to fill from the components' attributes.
     """
 
-    def __init__(self, ui: Any, valve: Any, cyl: Any, spec: Any, xdcr: Any, lc: Any, dt_s: float):
+    def __init__(self, ui: Any, valve: Any, cyl: Any, spec: Any, xdcr: Any, lc: Any, dt_s: float,
+                 *, compiled: bool | None = None):
         hysteretic = isinstance(spec, BoucWenSpecimen)
-        self.source = generate_source(
+        self.source = _module(generate_source(
             hysteretic=hysteretic, time_varying=isinstance(spec, StiffnessStepSpecimen),
             sharp_valve=valve._overlap == 0.0 and valve._leak == 0.0,
             external_leakage=cyl._cel != 0.0,
-            filter_order_x=xdcr._order, filter_order_f=lc._order)
+            filter_order_x=xdcr._order, filter_order_f=lc._order))
         (p11, p12), (p21, p22) = valve._phi
         g1, g2 = valve._gamma
         if hysteretic:
-            spec_c = (spec._k_el, spec._k_hys, spec._c, spec._inv_xy, spec._n, spec._n == 2.0,
+            spec_c = (spec._k_el, spec._k_hys, spec._c, spec._inv_xy, spec._n,
                       spec._gamma + spec._beta, spec._gamma + -spec._beta, 0.0, 0.0, 0.0, spec.mass_kg)
         else:
-            spec_c = (0.0, 0.0, spec.damping_n_s_per_m, 0.0, 0.0, False, 0.0, 0.0,
+            spec_c = (0.0, 0.0, spec.damping_n_s_per_m, 0.0, 0.0, 0.0, 0.0,
                       getattr(spec, "_k0", 0.0), getattr(spec, "_k1", 0.0), getattr(spec, "_t_step", 0.0),
                       spec.mass_kg)
-        namespace: dict[str, Any] = {
-            "math": math, "ui": ui, "valve": valve, "spec": spec, "xdcr": xdcr, "lc": lc,
-            "UI_VALVE": (ui._decay, ui._mean_weight, valve._inv_i_rated, p11, p12, p21, p22, g1, g2),
-            "ORIFICE": _orifice_coefficients(valve),
-            "CYL": (cyl._area, cyl._c, cyl._fc, cyl._inv_vs, cyl._inv_m, cyl._h, -cyl._h, cyl._cil,
-                    cyl._cel, cyl._beta, cyl._v0a, cyl._v0b),
-            "SPEC": spec_c,
-            "XDCR": _sensor_coefficients(xdcr), "LC": _sensor_coefficients(lc),
-            "STEP": (dt_s, 0.5 * dt_s, dt_s / 6.0, 1.0 / dt_s),
-        }
-        exec(compile(self.source, f"<fused RK4 of {type(spec).__name__}>", "exec"), namespace)  # noqa: S102
-        self.integrate: Callable[[list, float, float, float, int], None] = namespace["integrate"]
-        """``integrate(state, demand_a, supply_pa, return_pa, n)``: advance
-        ``state = [x, ẋ, p_A, p_B, z, F_lc, steps]`` in place by ``n`` steps with the demand held."""
+        coef = ((ui._decay, ui._mean_weight, valve._inv_i_rated, p11, p12, p21, p22, g1, g2)
+                + _orifice_coefficients(valve)
+                + (cyl._area, cyl._c, cyl._fc, cyl._inv_vs, cyl._inv_m, cyl._h, -cyl._h, cyl._cil,
+                   cyl._cel, cyl._beta, cyl._v0a, cyl._v0b)
+                + spec_c + _sensor_coefficients(xdcr) + _sensor_coefficients(lc)
+                + (dt_s, 0.5 * dt_s, dt_s / 6.0, 1.0 / dt_s))
+        if len(coef) != len(COEFFICIENTS):  # the generator and this list were edited apart
+            raise RuntimeError(f"expected {len(COEFFICIENTS)} coefficients, got {len(coef)}")
+        self.coefficients: tuple[float, ...] = tuple(float(v) for v in coef)
+        self.kernel, self.compiled = _load(self.source, "integrate", SIGNATURE, compiled,
+                                           f"fused RK4 of {type(spec).__name__}")
+        self.c = np.array(self.coefficients) if self.compiled else self.coefficients
+        """The coefficients as the kernel takes them (a float64 array compiled, a tuple in Python)."""
 
 
 def _orifice_coefficients(valve: Any) -> tuple[float, ...]:

@@ -68,7 +68,11 @@ class HydraulicPlant:
     use_components:
         Integrate through the component methods, stage by stage (the readable reference), instead of
         the fused loop of :mod:`rig_sim.hydraulic_rk4` (the same arithmetic, bit for bit, about twice
-        as fast).
+        as fast as Python, 5–10 times compiled).
+    compiled:
+        The fused loop compiled by numba (``None``: when ``controller.jit`` is on; see
+        :class:`rig_sim.hydraulic_rk4.FusedIntegrator`). Compilation, or loading numba's cached
+        machine code, happens here.
 
     Notes
     -----
@@ -87,7 +91,8 @@ class HydraulicPlant:
     Equations of each block are in the component modules and in ``docs/rig_model.md``.
     """
 
-    def __init__(self, config: RigConfig, seed: int = 0, *, use_components: bool = False):
+    def __init__(self, config: RigConfig, seed: int = 0, *, use_components: bool = False,
+                 compiled: bool | None = None):
         if not isinstance(config, RigConfig):
             raise TypeError(f"expected RigConfig, got {type(config).__name__}")
         config.validate()
@@ -104,7 +109,8 @@ class HydraulicPlant:
         self._time_varying = isinstance(self._spec, StiffnessStepSpecimen)
         self._hysteretic = isinstance(self._spec, BoucWenSpecimen)
         self._return_pa = config.cylinder.return_pressure_pa
-        self._fused = FusedIntegrator(self._ui, self._valve, self._cyl, self._spec, self._xdcr, self._lc, dt)
+        self._fused = FusedIntegrator(self._ui, self._valve, self._cyl, self._spec, self._xdcr, self._lc, dt,
+                                      compiled=compiled)
         self.use_components = bool(use_components)
         self.reset()
 
@@ -166,11 +172,17 @@ class HydraulicPlant:
         if n:
             if self.use_components:
                 self._integrate_components(valve_v, n)
-            else:
-                state = [self._x, self._v, self._pa, self._pb, self._z, self._f_lc, self._steps]
-                self._fused.integrate(state, self._ui.demand_a(valve_v), self._supply_eff_pa,
-                                      self._return_pa, n)
-                self._x, self._v, self._pa, self._pb, self._z, self._f_lc, self._steps = state
+            else:  # the generated loop (its state passed in and written back: see FusedIntegrator)
+                ui, valve, xdcr, lc, fused = self._ui, self._valve, self._xdcr, self._lc, self._fused
+                k_spec = 0.0 if self._hysteretic else self._spec.stiffness_n_per_m
+                (self._x, self._v, self._pa, self._pb, self._z, self._f_lc, ui.current_a, valve.spool_norm,
+                 valve.spool_rate_per_s, xdcr._y, xdcr._yd, lc._y, lc._yd, k_spec, self._steps
+                 ) = fused.kernel(fused.c, self._x, self._v, self._pa, self._pb, self._z, self._f_lc,
+                                  ui.current_a, valve.spool_norm, valve.spool_rate_per_s, xdcr._y, xdcr._yd,
+                                  lc._y, lc._yd, k_spec, self._steps, ui.demand_a(valve_v),
+                                  self._supply_eff_pa, self._return_pa, n)
+                if not self._hysteretic:  # a linear specimen's stiffness is state (a stiffness step)
+                    self._spec.stiffness_n_per_m = k_spec
         self._disp_meas = self._xdcr.measure()
         self._force_meas = self._lc.measure()
         self._sample = None
