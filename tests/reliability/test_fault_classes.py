@@ -114,9 +114,15 @@ def test_delay_is_ridden_through_and_seen_in_the_echo(hub_port, tmp_path):
     t_ok, lag = _echo_lag(run)
     in_delay = (t_ok > _rig_time_to_ctl(run, 2.1)) & (t_ok < _rig_time_to_ctl(run, 2.4))
     before = (t_ok > _rig_time_to_ctl(run, 1.0)) & (t_ok < _rig_time_to_ctl(run, 1.3))
-    # 5 ms at 1 kHz: the reply to command n arrives after command n+5
-    assert 4 <= np.median(lag[in_delay]) <= 6.5, np.bincount(lag[in_delay])
-    assert np.median(lag[before]) <= 1.5, np.bincount(lag[before])
+    # 5 ms at 1 kHz: the reply to command n arrives after command n+5. The most frequent lag, not the
+    # median: a scheduler stall of k ms on this machine spreads the lags of the frames queued behind it
+    # over 0..k (seen: a 15 ms stall moved the median of the undelayed window to 2), but leaves the mode
+    # where the wire puts it.
+    def mode(lags):
+        return int(np.argmax(np.bincount(lags, minlength=16)))
+
+    assert 4 <= mode(lag[in_delay]) <= 6, np.bincount(lag[in_delay])
+    assert mode(lag[before]) <= 1, np.bincount(lag[before])
     # A delayed stream stays in order (CAN sends one ID's frames FIFO): no counter jumps, nothing lost.
     # (Seen here on the node before 08db1f5: when the window ended, new frames overtook the held ones,
     # and the controller saw jumps of 5 and 12 and 64 phantom lost frames, old measurements used as new.)
@@ -137,12 +143,15 @@ def test_supply_loss_is_a_rig_fault_abort(hub_port, tmp_path):
 
 
 def test_frozen_counter_ends_in_feedback_timeout(hub_port, tmp_path):
-    # About the no-new-feedback detector, so not relaxed to 50; at 15 cycles it fires before the E2E
-    # rate detector would (16 repeats in a window of 200 frames are 8 % < 10 %), and rides through
-    # scheduler stalls of up to 14 ms.
+    # About the no-new-feedback detector, so not relaxed to 50; 15 cycles ride through scheduler stalls
+    # of up to 14 ms. The E2E rate detector is moved out of its way (stop rate 50 %): a frozen counter
+    # makes every frame a repeat, and after a stall the frames queued during it all arrive in one cycle,
+    # so the window can pass 10 % repeats before 15 cycles have gone by without new feedback (seen: 21 of
+    # 200). The rate detector's own reaction to repeats is test_sustained_duplicates_abort_on_error_rate.
     n = 15
     run = two_process_run(tmp_path, ctl_args=("--set", f"safety.feedback_timeout_cycles={n}",
-                                              "--set", "safety.feedback_timeout_s=0.5"),
+                                              "--set", "safety.feedback_timeout_s=0.5",
+                                              "--set", "safety.e2e_stop_rate=0.5"),
                           rig_args=_fault_args("freeze_counter:at=2"), retry_if=_spoiled(2.0))
     m, rig = run.metrics, run.rig
     assert m is not None, run.ctl_stderr
