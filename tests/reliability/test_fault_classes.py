@@ -220,22 +220,53 @@ def test_osi_sees_a_run_of_cycles_without_new_feedback_as_missing_measurements(h
     assert int(tel["comp_nan_inputs"][running][-1]) == int(np.sum(np.maximum(runs - 2, 0)))
 
 
-@pytest.mark.parametrize("echo_wait_s", [0.0, pytest.param(0.00045, marks=pytest.mark.xfail(
-    strict=False, reason="known open bug: in about 1 run in 5 the wait has no effect (fresh ~0.2); "
-                         "echo_wait_s is off by default and in every shipped scenario"))])
-def test_echo_wait_takes_the_answer_to_the_last_command(hub_port, tmp_path, echo_wait_s):
-    """With the feedback delayed by 0.4 ms (round trip ~0.9-1.2 ms on the hub), the reply to command n
-    arrives after command n+1 was sent unless the loop waits for it ([test] echo_wait_s)."""
+def _send_phase_ms(run, lo_s: float, hi_s: float) -> float:
+    """Circular mean of the command frames' send times modulo the period, in ms, between two rig
+    times: where in its period the loop sends."""
+    fr = run.frames()
+    ct = fr[(fr["rx"] == 0) & (fr["id"] == COMMAND_ID)]["t_s"]
+    sel = (ct > _rig_time_to_ctl(run, lo_s)) & (ct < _rig_time_to_ctl(run, hi_s))
+    angle = np.angle(np.mean(np.exp(2j * np.pi * ((ct[sel] - ct[0]) / PERIOD_S))))
+    return float(angle / (2 * np.pi) * PERIOD_S * 1e3)
+
+
+def _phase_shift_ms(a_ms: float, b_ms: float) -> float:
+    return (b_ms - a_ms + 0.5 * PERIOD_S * 1e3) % (PERIOD_S * 1e3) - 0.5 * PERIOD_S * 1e3
+
+
+def test_without_echo_wait_the_loop_takes_what_is_there(hub_port, tmp_path):
+    """``[test] echo_wait_s = 0`` (the default): with every reply delayed past the next cycle's start
+    (0.95 ms: the reply to command n arrives after the cycle that sends n+1 has begun, whatever the
+    bus's own round trip), the loop does not wait for it: it keeps sending at the same place in its
+    period, and the newest feedback it has answers an older command."""
+    run = two_process_run(tmp_path, rig_args=_fault_args("delay:at=2.0,duration=1.0,delay=0.00095"),
+                          ctl_args=RELAXED + ("--set", "test.echo_wait_s=0.0"), retry_if=_spoiled(None))
+    m = run.metrics
+    assert m is not None, run.ctl_stderr
+    assert m["final_state"] == "DONE", (m.get("abort_detail"), run.ctl_stderr[-2000:])
+    t, lag = _echo_lag(run)
+    in_delay = (t > _rig_time_to_ctl(run, 2.2)) & (t < _rig_time_to_ctl(run, 2.9))
+    assert float(np.mean(lag[in_delay] == 0)) < 0.5, np.bincount(lag[in_delay])
+    # a wait would move the send later by the reply's lateness (0.1-0.5 ms here); the spread of the
+    # send phase between windows on this machine is a few tens of us
+    shift = _phase_shift_ms(_send_phase_ms(run, 1.0, 1.9), _send_phase_ms(run, 2.2, 2.9))
+    assert abs(shift) < 0.1, shift
+
+
+@pytest.mark.xfail(strict=False, reason=(
+    "known design limit: the wait moves the cycle's send later, so when the replies are late in every "
+    "cycle the next one is later still and the wait runs to its timeout (seen on machine B: fresh 0.26 "
+    "with the wait against 0.82 without); echo_wait_s is off by default and in every shipped scenario "
+    "(docs/hybrid.md)"))
+def test_echo_wait_takes_the_answer_to_the_last_command(hub_port, tmp_path):
+    """With the feedback delayed by 0.4 ms, a 0.45 ms wait ([test] echo_wait_s) should let the loop
+    take the answer to its last command in most cycles of the delay window."""
     run = two_process_run(tmp_path, rig_args=_fault_args("delay:at=2.0,duration=1.0,delay=0.0004"),
-                          ctl_args=RELAXED + ("--set", f"test.echo_wait_s={echo_wait_s}"),
+                          ctl_args=RELAXED + ("--set", "test.echo_wait_s=0.00045"),
                           retry_if=_spoiled(None))
     m = run.metrics
     assert m is not None, run.ctl_stderr
     assert m["final_state"] == "DONE", (m.get("abort_detail"), run.ctl_stderr[-2000:])
     t, lag = _echo_lag(run)
     in_delay = (t > _rig_time_to_ctl(run, 2.2)) & (t < _rig_time_to_ctl(run, 2.9))
-    fresh = float(np.mean(lag[in_delay] == 0))
-    if echo_wait_s == 0.0:
-        assert fresh < 0.5, np.bincount(lag[in_delay])   # mostly one command behind
-    else:
-        assert fresh > 0.7, np.bincount(lag[in_delay])   # the loop waited for the answer
+    assert float(np.mean(lag[in_delay] == 0)) > 0.7, np.bincount(lag[in_delay])
