@@ -22,16 +22,16 @@ import argparse
 import sys
 import textwrap
 
-from controller import cliutil
+from rths_common import cliutil
 
 PROG = "rths"
 
 
 def cmd_ping(args: argparse.Namespace) -> int:
-    from controller.errors import ConfigError
-    from controller.link import bus as busmod
-    from controller.link.codec import Link, load_database
-    from controller.ping import ping, wait_for_rig
+    from rths_common.errors import ConfigError
+    from rths_common.link import bus as busmod
+    from rths_common.link.codec import Link, load_database
+    from controller.commands.ping import ping, wait_for_rig
 
     if args.count < 1:
         raise ConfigError(f"expected --count >= 1, got {args.count}", source="command line", key="count")
@@ -74,8 +74,8 @@ def cmd_ping(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from controller.runner import run_test
-    from controller.testdef import load_test
+    from controller.commands.runner import run_test
+    from controller.config.testdef import load_test
 
     overrides = cliutil.parse_key_values(args.set, "--set")
     if args.rate is not None:
@@ -122,8 +122,8 @@ def _no_rt_hub(args: argparse.Namespace) -> None:
 def _probe_or_stop(cfg, base_dir, args):
     """``rths run --probe``: the machine check of this test; None (after saying why) on CANNOT HOLD
     without --force."""
-    from controller.machine_probe import machine_check
-    from controller.machine_verdict import CANNOT
+    from controller.commands.machine_probe import machine_check
+    from controller.commands.machine_verdict import CANNOT
 
     check = machine_check(cfg, base_dir, duration_s=args.probe_duration, realtime=not args.no_rt, cpu=args.cpu,
                           dbc=args.dbc)
@@ -142,7 +142,7 @@ def _progress_bar(cfg, args):
         return None, lambda: None
     from tqdm import tqdm
 
-    from controller.testdef import TestConfig  # noqa: F401
+    from controller.config.testdef import TestConfig  # noqa: F401
 
     bar = tqdm(total=None, unit="cycle", desc=cfg.test.name[:24], leave=False, mininterval=0.25)
     last = [0]
@@ -188,11 +188,11 @@ def _print_summary(run_dir, metrics: dict) -> None:
 def cmd_sweep(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from controller import sweep as sw
-    from controller import tomlconfig
-    from controller.errors import ConfigError
-    from controller.runner import run_test
-    from controller.testdef import TestConfig, load_test
+    from controller.commands import sweep as sw
+    from rths_common import tomlconfig
+    from rths_common.errors import ConfigError
+    from controller.commands.runner import run_test
+    from controller.config.testdef import TestConfig, load_test
 
     settings = sw.SweepSettings(amplitude_m=args.amplitude_mm * 1e-3, f0_hz=args.f0, f1_hz=args.f1,
                                 duration_s=args.duration)
@@ -249,9 +249,9 @@ def _check_machine(args: argparse.Namespace):
     """``rths check``: kernel facts, speed calibration and the probe of the test's per-cycle work."""
     from pathlib import Path
 
-    from controller.errors import ConfigError
-    from controller.machine_probe import machine_check
-    from controller.testdef import load_test
+    from rths_common.errors import ConfigError
+    from controller.commands.machine_probe import machine_check
+    from controller.config.testdef import load_test
 
     if not 0 < args.probe_duration <= 600:
         raise ConfigError(f"expected 0 < --probe-duration <= 600 s, got {args.probe_duration:g}",
@@ -261,7 +261,7 @@ def _check_machine(args: argparse.Namespace):
         if args.test:
             path = Path(args.test)
         else:
-            from controller.demo import DEMO_CASES, scenario_path
+            from controller.commands.demo import DEMO_CASES, scenario_path
 
             path = scenario_path(DEMO_CASES[-1].scenario)  # the demo's OSI case: the vRTHS partition
         cfg, base = load_test(path, {"test.rate_hz": args.rate}), path.resolve().parent
@@ -274,9 +274,9 @@ def _check_machine(args: argparse.Namespace):
 
 def cmd_check(args: argparse.Namespace) -> int:
     """Machine check, capability check of the interface, and (unless --no-rig) a dry run against the rig."""
-    from controller.buscheck import check_bus
-    from controller.link import bus as busmod
-    from controller.machine_verdict import CANNOT
+    from controller.commands.buscheck import check_bus
+    from rths_common.link import bus as busmod
+    from controller.commands.machine_verdict import CANNOT
 
     _no_rt_hub(args)
     machine = _check_machine(args)
@@ -328,11 +328,11 @@ def _dry_run(bus, args) -> dict:
     import tempfile
     from pathlib import Path
 
-    from controller import tomlconfig
-    from controller.link.codec import Link, load_database
-    from controller.loop import ArrayTarget, ControlLoop
-    from controller.telemetry import RunFolder
-    from controller.testdef import TestConfig
+    from rths_common import tomlconfig
+    from rths_common.link.codec import Link, load_database
+    from controller.runtime.loop import ArrayTarget, ControlLoop
+    from controller.runtime.telemetry import RunFolder
+    from controller.config.testdef import TestConfig
 
     data: dict = {}
     tomlconfig.set_dotted(data, "test.rate_hz", args.rate)
@@ -351,14 +351,14 @@ def _dry_run(bus, args) -> dict:
 def cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from controller.errors import ConfigError
-    from controller.report import build_report
+    from rths_common.errors import ConfigError
+    from controller.reports.report import build_report
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "telemetry.schema.json").exists():
         raise ConfigError("not a run folder (no telemetry.schema.json)", source=str(run_dir))
     if not any((run_dir / f"can.{ext}").exists() for ext in ("blf", "asc")) and (run_dir / "frames.bin").exists():
-        from controller.telemetry import export_can_log
+        from controller.runtime.telemetry import export_can_log
 
         log_path = export_can_log(run_dir, "blf", _start_wall_time(run_dir))
         print(f"CAN log: {log_path} (rebuilt from frames.bin)")
@@ -377,7 +377,7 @@ def _start_wall_time(run_dir) -> float | None:
 
 
 # ---------------------------------------------------------------- hybrid: rths demo / benchmark / motion
-# (controller/demo.py, controller/benchmark.py, controller/substructure/ground_motions.py)
+# (controller/commands/demo.py, controller/commands/benchmark.py, controller/substructure/ground_motions.py)
 
 def _say(text: str) -> None:
     print(f"{PROG}: {text}", file=sys.stderr, flush=True)
@@ -388,8 +388,8 @@ def _quiet_runs(args) -> None:
     import logging
 
     if not args.debug:
-        for name in ("controller.loop", "controller.runner", "controller.timing", "controller.hybrid_source",
-                     "rig_sim"):
+        for name in ("controller.runtime.loop", "controller.commands.runner", "controller.runtime.timing",
+                     "rths_common.realtime", "controller.config.hybrid_source", "rig_sim"):
             logging.getLogger(name).setLevel(logging.WARNING)
 
 
@@ -429,7 +429,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     _quiet_runs(args)
-    from controller.demo import format_summary, run_demo
+    from controller.commands.demo import format_summary, run_demo
 
     spec = cliutil.bus_spec_from_args(args)
     bus_args = []
@@ -440,7 +440,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             bus_args += [flag, str(value)]
     for opt in args.bus_option or []:
         bus_args += ["--bus-option", opt]
-    from controller.demo import MachineCannotHold
+    from controller.commands.demo import MachineCannotHold
 
     stop = cliutil.install_stop_handlers()
     say = (lambda s: None) if args.quiet else _say
@@ -472,7 +472,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     _quiet_runs(args)
-    from controller.benchmark import benchmark_markdown, run_benchmark
+    from controller.commands.benchmark import benchmark_markdown, run_benchmark
 
     stop = cliutil.install_stop_handlers()
     comps = [c.strip() for c in args.compensators.split(",") if c.strip()] if args.compensators else None
@@ -480,7 +480,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     for key, value in cliutil.parse_key_values(args.set, "--set").items():
         name, dot, param = key.partition(".")
         if not dot or not param:
-            from controller.errors import ConfigError
+            from rths_common.errors import ConfigError
 
             raise ConfigError(f"expected COMPENSATOR.KEY=VALUE, got {key!r}", source="command line", key="--set")
         params.setdefault(name, {})[param] = value
@@ -496,7 +496,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def cmd_motion(args: argparse.Namespace) -> int:
-    from controller.errors import ConfigError
+    from rths_common.errors import ConfigError
     from controller.substructure.ground_motions import load_motion, summary
 
     for name in ("scale", "time_scale"):
@@ -520,14 +520,14 @@ def cmd_motion(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- end hybrid
 
 
-# ---------------------------------------------------------------- compare (controller/compare.py)
+# ---------------------------------------------------------------- compare (controller/commands/compare.py)
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     _quiet_runs(args)
-    from controller import compare as cmp
-    from controller.errors import ConfigError
+    from controller.commands import compare as cmp
+    from rths_common.errors import ConfigError
 
     scenario = cmp.load_scenario(args.scenario)
     specs = None
@@ -748,7 +748,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "its delay and model. Prints a markdown table (J1, J2, J3, loop area, compute "
                     "time per step); keeps every run folder, compare.json, compare.md and overlay plots "
                     "in --out. Exit status 1 if a run aborted.")
-    p.add_argument("scenario", metavar="SCENARIO.toml", help="compare scenario (controller/scenarios/compare_*.toml)")
+    p.add_argument("scenario", metavar="SCENARIO.toml", help="compare scenario (controller/config/scenarios/compare_*.toml)")
     cliutil.add_bus_arguments(p)
     cliutil.add_common_arguments(p)
     p.add_argument("--compensators", metavar="A,B:K=V",

@@ -19,9 +19,9 @@ import sys
 import textwrap
 from pathlib import Path
 
-from controller import cliutil
-from controller.errors import ConfigError
-from controller.tomlconfig import load_toml
+from rths_common import cliutil
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import load_toml
 
 log = logging.getLogger("rig_sim")
 
@@ -91,8 +91,8 @@ def report_summary(report) -> dict:
 def cmd_run(args: argparse.Namespace) -> int:
     import threading
 
-    from controller.link import bus as busmod
-    from controller.link.codec import Link, load_database
+    from rths_common.link import bus as busmod
+    from rths_common.link.codec import Link, load_database
     from rig_sim.faults import FaultPlan
     from rig_sim.node import RigNode
     from rig_sim.plant import build_plant
@@ -120,7 +120,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     # the first allowed CPU; the controller spins on the last one, so they never share a CPU (the
     # kernel throttles a CPU whose real-time tasks use more than 95 % of it). The rig blocks in recv
     # between frames. Lockstep does not depend on timing: no privileges asked.
-    from controller.timing import RIG_PRIORITY, enter_realtime, not_requested
+    from rths_common.realtime import RIG_PRIORITY, enter_realtime, not_requested
 
     if args.clock != "realtime":
         rt = not_requested("rig", "lockstep clock")
@@ -146,7 +146,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             timer.cancel()
         bus.shutdown()
         if rt.requested:  # (matters when main() runs inside another program, e.g. a test)
-            from controller.timing import leave_realtime
+            from rths_common.realtime import leave_realtime
 
             leave_realtime()
     summary = report_summary(report)

@@ -12,9 +12,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from controller import tomlconfig
-from controller.errors import ConfigError
-from controller.tomlconfig import param
+from rths_common import tomlconfig
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 from rig_sim.components.cylinder import CylinderParams
 from rig_sim.components.servo_valve import ServoValveParams
 from rig_sim.components.specimen import SpecimenParams

@@ -25,7 +25,7 @@ import random
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 FRAME_FAULTS = ("drop", "delay", "duplicate", "corrupt", "freeze_counter")
 SENSOR_FAULTS = ("stuck_sensor", "noisy_sensor")

@@ -7,7 +7,7 @@ module writes the same arithmetic as one loop over local floats, the four stages
 specialised for the plant's configuration (specimen kind, filter orders, valve with or without
 overlap/leakage), generated once per plant: as Python about half the instructions of the component
 calls (371 k against 710 k per 1 ms of rig time, callgrind), compiled to machine code by numba
-through :func:`controller.jit.source_kernel` when numba is on 40 k (each figure with ``advance`` +
+through :func:`rths_common.jit.source_kernel` when numba is on 40 k (each figure with ``advance`` +
 ``sample`` around the loop; ``RTHS_JIT=0`` keeps the Python loop).
 
 One set of equations: the component methods (``UIConverter.step``, ``ServoValve.step``/``flows``,
@@ -48,8 +48,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from controller import jit
-from controller.errors import ConfigError
+from rths_common import jit
+from rths_common.errors import ConfigError
 from rig_sim.components.specimen import BoucWenSpecimen, StiffnessStepSpecimen
 
 # Orifice flows (ServoValve.flows) at spool position {xv} and chamber pressures {pa}, {pb}.
@@ -249,7 +249,7 @@ def _module(function_source: str) -> str:
 
 
 def _load(source: str, name: str, signature: str, compiled: bool | None, what: str) -> tuple[Callable, bool]:
-    """``name`` of the module ``source``: compiled by numba (controller/jit.py) or executed as Python.
+    """``name`` of the module ``source``: compiled by numba (rths_common/jit.py) or executed as Python.
 
     ``compiled`` None takes numba when it is on; True requires it; False never uses it."""
     fn = None
@@ -304,7 +304,7 @@ class FusedIntegrator:
     dt_s:
         Internal step.
     compiled:
-        ``None`` (default): the loop compiled to machine code by numba when ``controller.jit`` is on
+        ``None`` (default): the loop compiled to machine code by numba when ``rths_common.jit`` is on
         (``RTHS_JIT`` not 0 and numba installed), else run as Python; ``True``: compiled or a
         :class:`ConfigError`; ``False``: Python. Both run the same source and give the same bits
         (tests/unit/test_rig_fused.py); compiling (or loading numba's cached machine code) happens

@@ -31,7 +31,7 @@ from typing import Any
 
 import can
 
-from controller.link.codec import Link, load_database
+from rths_common.link.codec import Link, load_database
 
 
 class _Pipe(can.BusABC):

@@ -44,9 +44,9 @@ from typing import Any
 
 import can
 
-from controller.errors import ConfigError
-from controller.link import codec
-from controller.link.wire import frame_bits
+from rths_common.errors import ConfigError
+from rths_common.link import codec
+from rths_common.link.wire import frame_bits
 from rig_sim.faults import FaultPlan
 from rig_sim.gaps import GapHandling
 from rig_sim.states import (ARMED, F_COMMAND_E2E, F_FORCE, F_INTERNAL, F_LOCKSTEP, F_SENSOR, F_STOP,  # noqa: F401
@@ -172,7 +172,7 @@ class RigNode(GapHandling):
     bus:
         Any python-can bus (the node never asks which interface it is).
     link:
-        A :class:`controller.link.codec.Link` for node ``"RIG"``.
+        A :class:`rths_common.link.codec.Link` for node ``"RIG"``.
     plant:
         The physics (see the module docstring).
     settings:

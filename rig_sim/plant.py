@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 from rig_sim.components.cylinder import Cylinder
 from rig_sim.components.servo_valve import ServoValve
 from rig_sim.components.specimen import BoucWenSpecimen, StiffnessStepSpecimen, build_specimen
@@ -70,7 +70,7 @@ class HydraulicPlant:
         the fused loop of :mod:`rig_sim.hydraulic_rk4` (the same arithmetic, bit for bit, about twice
         as fast as Python, 5–10 times compiled).
     compiled:
-        The fused loop compiled by numba (``None``: when ``controller.jit`` is on; see
+        The fused loop compiled by numba (``None``: when ``rths_common.jit`` is on; see
         :class:`rig_sim.hydraulic_rk4.FusedIntegrator`). Compilation, or loading numba's cached
         machine code, happens here.
 

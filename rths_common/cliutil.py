@@ -15,8 +15,8 @@ import threading
 import traceback
 from typing import Any, Callable
 
-from controller.errors import RthsError
-from controller.link import bus as busmod
+from rths_common.errors import RthsError
+from rths_common.link import bus as busmod
 
 EXIT_OK = 0
 EXIT_ERROR = 2
@@ -61,7 +61,7 @@ def parse_key_values(items: list[str] | None, flag: str) -> dict[str, Any]:
     """``KEY=VALUE`` items with TOML values (a bare word is a string)."""
     import tomllib
 
-    from controller.errors import ConfigError
+    from rths_common.errors import ConfigError
 
     out: dict[str, Any] = {}
     for item in items or []:

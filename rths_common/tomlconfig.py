@@ -29,7 +29,7 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 _META = "rths"
 

@@ -22,7 +22,7 @@ def pytest_addoption(parser):
 
 @pytest.fixture(scope="session")
 def db():
-    from controller.link.codec import load_database
+    from rths_common.link.codec import load_database
 
     return load_database()
 
@@ -51,7 +51,7 @@ def hub_port(monkeypatch):
     port = free_port()
     monkeypatch.setenv("RTHS_HUB_PORT", str(port))
     yield port
-    from controller.link.hub import port_open
+    from rths_common.link.hub import port_open
 
     deadline = time.monotonic() + 10
     while port_open(port) and time.monotonic() < deadline:
@@ -94,7 +94,7 @@ def wait_running(proc: subprocess.Popen, out_dir: Path, *, then_s: float = 0.0, 
     ``then_s`` more. A fixed sleep is not enough on a slow, shared machine: the start-up (imports, the
     compiled kernels, arming) took 2-6 s there, and a test that kills the rig "inside RUNNING" must
     not kill it while the controller is still connecting."""
-    from controller.telemetry import read_events
+    from controller.runtime.telemetry import read_events
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

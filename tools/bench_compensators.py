@@ -31,7 +31,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dt-ms", type=float, default=1.0)
     ap.add_argument("--no-timing", action="store_true")
     args = ap.parse_args(argv)
-    from controller.machine import calibrate, calibration_line
+    from controller.commands.machine import calibrate, calibration_line
 
     print(calibration_line(calibrate()), flush=True)  # beside the figures: which machine (issue 11, item 8)
     dt = args.dt_ms * 1e-3

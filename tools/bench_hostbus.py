@@ -26,12 +26,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller.link import hub  # noqa: E402
+from rths_common.link import hub  # noqa: E402
 
 ECHO = """
 import sys, can
 sys.path.insert(0, sys.argv[3])
-from controller.link import hub
+from rths_common.link import hub
 bus = hub.open_client(int(sys.argv[2])) if sys.argv[1] == "hub" else can.Bus(interface="hostbus", channel=sys.argv[2])
 print("ready", flush=True)
 while True:

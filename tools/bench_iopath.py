@@ -5,7 +5,7 @@
     python tools/bench_iopath.py --trees /tmp/base . --repeat 5   # two code trees, runs interleaved
 
 Each run is a fresh process that imports ``controller`` from one tree and builds a real
-:class:`controller.loop.ControlLoop` for the demo's OSI case (``hybrid_vrths_elcentro.toml``) on a host
+:class:`controller.runtime.loop.ControlLoop` for the demo's OSI case (``hybrid_vrths_elcentro.toml``) on a host
 bus of its own. A peer process on that bus answers every ``RTHS_Command`` as ``rig-sim run`` does:
 ``RIG_Feedback`` echoing the command's alive counter (a stand-in actuator integrating the valve command,
 force from the specimen's spring), ``RIG_Hydraulics`` every 10 commands, ``RIG_Status`` every 100. The
@@ -50,9 +50,9 @@ PATHS = ("read", "work", "send", "record", "cycle")
 PEER = r"""
 import os, sys
 sys.path.insert(0, sys.argv[1])
-from controller.link.codec import Link
-from controller.link.hostbus import HostBus
-from controller.timing import enter_realtime
+from rths_common.link.codec import Link
+from rths_common.link.hostbus import HostBus
+from rths_common.realtime import enter_realtime
 cpu = int(sys.argv[3])
 if cpu >= 0:
     enter_realtime(priority=40, cpu=cpu, role="rig")
@@ -105,17 +105,18 @@ def one_run(tree: Path, cycles: int, rt: bool) -> dict:
     import numpy as np
 
     import controller
-    from controller import safety as sf
-    from controller.link.codec import Link
-    from controller.link.hostbus import HostBus
-    from controller.loop import ControlLoop
-    from controller.runner import _diagnostic_keys, build_source
-    from controller.telemetry import RunFolder
-    from controller.testdef import load_test
-    from controller.timing import DeadlineClock, enter_realtime, leave_realtime
+    from controller.runtime import safety as sf
+    from rths_common.link.codec import Link
+    from rths_common.link.hostbus import HostBus
+    from controller.runtime.loop import ControlLoop
+    from controller.commands.runner import _diagnostic_keys, build_source
+    from controller.runtime.telemetry import RunFolder
+    from controller.config.testdef import load_test
+    from controller.runtime.timing import DeadlineClock
+    from rths_common.realtime import enter_realtime, leave_realtime
 
     assert Path(controller.__file__).resolve().is_relative_to(tree.resolve()), controller.__file__
-    cfg = load_test(tree / "controller" / "scenarios" / "hybrid_vrths_elcentro.toml")
+    cfg = load_test(tree / "controller" / "config" / "scenarios" / "hybrid_vrths_elcentro.toml")
     tmp = Path(tempfile.mkdtemp(prefix="rths-bench-iopath-"))
     channel = str(tmp / "bus")
     cpus = sorted(os.sched_getaffinity(0))
@@ -201,16 +202,16 @@ def inproc(tree: Path, mode: str, cycles: int, timed: bool = False) -> None:
     sys.path.insert(0, str(tree))
     import math
 
-    from controller import safety as sf
-    from controller.link import hostbus_frame
-    from controller.link.codec import Link
-    from controller.link.hostbus import HostBus
-    from controller.loop import ControlLoop
-    from controller.runner import _diagnostic_keys, build_source
-    from controller.telemetry import RunFolder
-    from controller.testdef import load_test
+    from controller.runtime import safety as sf
+    from rths_common.link import hostbus_frame
+    from rths_common.link.codec import Link
+    from rths_common.link.hostbus import HostBus
+    from controller.runtime.loop import ControlLoop
+    from controller.commands.runner import _diagnostic_keys, build_source
+    from controller.runtime.telemetry import RunFolder
+    from controller.config.testdef import load_test
 
-    cfg = load_test(tree / "controller" / "scenarios" / "hybrid_vrths_elcentro.toml")
+    cfg = load_test(tree / "controller" / "config" / "scenarios" / "hybrid_vrths_elcentro.toml")
     tmp = Path(tempfile.mkdtemp(prefix="rths-bench-iopath-"))
     peer = HostBus(channel=str(tmp / "bus"))
     bus = HostBus(channel=str(tmp / "bus"))
@@ -306,7 +307,7 @@ def main(argv=None) -> int:
         print(json.dumps(one_run(args.trees[0].resolve(), args.cycles, not args.no_rt)))
         return 0
     sys.path.insert(0, str(HERE))
-    from controller.machine import calibrate, calibration_line
+    from controller.commands.machine import calibrate, calibration_line
 
     print(calibration_line(calibrate()))
     results: dict[str, list[dict]] = {str(t): [] for t in args.trees}

@@ -27,12 +27,15 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_SCENARIO = "controller/scenarios/hybrid_vrths_elcentro.toml"
+DEFAULT_SCENARIO = "controller/config/scenarios/hybrid_vrths_elcentro.toml"
 
 
 def one_run(tree: Path, scenario: str, rig: str, workdir: Path) -> dict:
     out = Path(tempfile.mkdtemp(dir=workdir))
-    cmd = [sys.executable, "-m", "controller", "run", str(tree / scenario), "-i", "rigsim", "-c", rig,
+    path = tree / scenario
+    if not path.exists() and scenario.startswith("controller/config/"):
+        path = tree / scenario.replace("controller/config/", "controller/", 1)  # a tree of the older layout
+    cmd = [sys.executable, "-m", "controller", "run", str(path), "-i", "rigsim", "-c", rig,
            "--bus-option", "rate_hz=1000", "--clock", "lockstep", "--no-report",
            "--set", 'output.can_log="none"', "--out", str(out)]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -62,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     trees = [t.resolve() for t in (args.tree or [ROOT])]
     sys.path.insert(0, str(ROOT))
-    from controller.machine import calibrate, calibration_line
+    from controller.commands.machine import calibrate, calibration_line
 
     cal = calibrate()
     print(calibration_line(cal), flush=True)  # beside the figures: which machine (issue 11, item 8)

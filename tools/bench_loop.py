@@ -59,7 +59,7 @@ def main() -> int:
     ap.add_argument("--channel")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    from controller.machine import calibrate, calibration_line
+    from controller.commands.machine import calibrate, calibration_line
 
     print(calibration_line(calibrate()), flush=True)  # beside the figures: which machine (issue 11, item 8)
     bus = []

@@ -54,7 +54,7 @@ def isolate(cmd: list[str]) -> list[str]:
 
 
 def calibration() -> str:
-    from controller.machine import calibrate, calibration_line
+    from controller.commands.machine import calibrate, calibration_line
 
     return calibration_line(calibrate())
 

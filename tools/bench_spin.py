@@ -15,7 +15,7 @@ import statistics
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_TEST = ROOT / "controller" / "scenarios" / "hybrid_vrths_elcentro.toml"
+DEFAULT_TEST = ROOT / "controller" / "config" / "scenarios" / "hybrid_vrths_elcentro.toml"
 
 
 def main() -> None:
@@ -26,10 +26,10 @@ def main() -> None:
     ap.add_argument("--test", type=Path, default=DEFAULT_TEST, help="test whose per-cycle work is probed")
     args = ap.parse_args()
 
-    from controller import timing
-    from controller.machine import calibrate, calibration_line
-    from controller.machine_probe import run_probe
-    from controller.testdef import load_test
+    from controller.runtime import timing
+    from controller.commands.machine import calibrate, calibration_line
+    from controller.commands.machine_probe import run_probe
+    from controller.config.testdef import load_test
 
     print(calibration_line(calibrate()), flush=True)
     cfg = load_test(args.test)

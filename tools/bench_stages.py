@@ -34,12 +34,12 @@ def timed(fn, n: int) -> np.ndarray:
 def stages(n: int) -> dict[str, callable]:
     from controller.compensation import REGISTRY, create
     from controller.control.law import ControlConfig, DisplacementLaw
-    from controller.link.codec import Link
+    from rths_common.link.codec import Link
     from controller.substructure.ground_motions import load_motion
     from controller.substructure.hybrid import HybridSubstructure
     from controller.substructure.models import vrths_benchmark_case
-    from controller.telemetry import RunFolder
-    from controller.tomlconfig import from_mapping
+    from controller.runtime.telemetry import RunFolder
+    from rths_common.tomlconfig import from_mapping
 
     dt = 1e-3
     ctrl, rig = Link("RTHS"), Link("RIG")
@@ -80,7 +80,7 @@ def main() -> int:
     ap.add_argument("--cycles", type=int, default=20000)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    from controller.machine import calibrate, calibration_line
+    from controller.commands.machine import calibrate, calibration_line
 
     print(calibration_line(calibrate()), flush=True)  # beside the figures: which machine (issue 11, item 8)
     results: dict[str, list[np.ndarray]] = {}

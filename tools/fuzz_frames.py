@@ -58,14 +58,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import can  # noqa: E402
 from cantools.autosar import apply_profile2_crc  # noqa: E402
 
-from controller.link import codec  # noqa: E402
+from rths_common.link import codec  # noqa: E402
 
 KINDS = ("random_std", "random_ext", "remote", "error", "fd", "bad_crc", "wrong_length", "out_of_range")
 PROTOCOL_KINDS = ("bad_crc", "wrong_length", "out_of_range")
 DEFAULT_MIX = {"random_std": 0.55, "random_ext": 0.15, "remote": 0.05, "error": 0.02, "fd": 0.05,
                "bad_crc": 0.06, "wrong_length": 0.06, "out_of_range": 0.06}
 NODES = ("RIG", "RTHS")
-BUS_SPEED_FPS = 7400  # 1 Mbit/s / 135 bits per worst-case 8-byte frame (controller/link/wire.py)
+BUS_SPEED_FPS = 7400  # 1 Mbit/s / 135 bits per worst-case 8-byte frame (rths_common/link/wire.py)
 
 
 @dataclass
@@ -299,9 +299,9 @@ def _parse_mix(text: str | None) -> dict[str, float] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from controller import cliutil
-    from controller.errors import RthsError
-    from controller.link import bus as busmod
+    from rths_common import cliutil
+    from rths_common.errors import RthsError
+    from rths_common.link import bus as busmod
 
     parser = argparse.ArgumentParser(prog="fuzz_frames.py", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

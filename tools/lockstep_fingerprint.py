@@ -31,10 +31,10 @@ COLUMNS = ("state", "target_m", "command_m", "measured_m", "force_n", "valve_v")
 
 
 def fingerprint(scenario: str, rig: str, workdir: Path) -> dict:
-    from controller.telemetry import read_telemetry
+    from controller.runtime.telemetry import read_telemetry
 
     out = workdir / Path(scenario).stem
-    cmd = [sys.executable, "-m", "controller", "run", str(ROOT / "controller" / "scenarios" / scenario),
+    cmd = [sys.executable, "-m", "controller", "run", str(ROOT / "controller" / "config" / "scenarios" / scenario),
            "-i", "rigsim", "-c", rig, "--bus-option", "rate_hz=1000", "--clock", "lockstep",
            "--no-report", "--set", 'output.can_log="none"', "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True)

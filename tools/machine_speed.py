@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Machine-speed calibration (issue 11, item 8): print it beside any benchmark figure.
 
-Two fixed micro-benchmarks (controller/machine.py: calibrate):
+Two fixed micro-benchmarks (controller/commands/machine.py: calibrate):
 
 * pure Python: ``total = 0; for i in range(10_000_000): total += i`` at module level, seconds
   (issue 11's reference machine: 1.54 s);
@@ -20,7 +20,7 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
-    from controller.machine import calibrate, calibration_line
+    from controller.commands.machine import calibrate, calibration_line
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3, help="runs of each benchmark; the best counts (default 3)")

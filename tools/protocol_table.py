@@ -7,8 +7,8 @@
 import sys
 from pathlib import Path
 
-from controller.link.codec import load_database
-from controller.link.protocol_doc import protocol_table
+from rths_common.link.codec import load_database
+from rths_common.link.protocol_doc import protocol_table
 
 table = protocol_table(load_database(Path(__file__).resolve().parents[1] / "dbc" / "rths.dbc"))
 if "--check" in sys.argv:

@@ -2,7 +2,7 @@
 """Ride-through matrix: the demo case in lockstep with injected stalls and late feedback.
 
 Runs ``hybrid_vrths_elcentro.toml`` (OSI) and its uncompensated twin against the in-process rig, with
-the demo's ride-through limits (``controller.demo.DEMO_SAFETY``, rig watchdog 0.2 s), stall-free and
+the demo's ride-through limits (``controller.commands.demo.DEMO_SAFETY``, rig watchdog 0.2 s), stall-free and
 with each stall, and prints one row per run: final state, J2, J4, the stall's peak tracking error and
 recovery time (metrics.json ``ride_through``). Deterministic: two runs print the same numbers.
 
@@ -22,10 +22,10 @@ sys.path.insert(0, str(ROOT))
 
 
 def run_case(scenario: str, overrides: dict, faults: list[str], bus_extra: dict, out: Path) -> dict:
-    from controller.demo import DEMO_RIG_WATCHDOG_S, DEMO_SAFETY, scenario_path
-    from controller.link import bus as busmod
-    from controller.runner import run_test
-    from controller.testdef import load_test
+    from controller.commands.demo import DEMO_RIG_WATCHDOG_S, DEMO_SAFETY, scenario_path
+    from rths_common.link import bus as busmod
+    from controller.commands.runner import run_test
+    from controller.config.testdef import load_test
 
     path = scenario_path(scenario)
     cfg = load_test(path, {"output.report": False, "output.can_log": "none", "test.clock": "lockstep",
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
-    from controller.cliutil import parse_key_values
+    from rths_common.cliutil import parse_key_values
 
     overrides = {"control.law": args.law, **parse_key_values(args.set, "--set")}
     if args.duration > 0:

@@ -50,7 +50,7 @@ def perturbed_rig_toml(seed: int) -> str:
 
 
 def _bus_spec(channel: str, rate_hz: float):
-    from controller.link import bus as busmod
+    from rths_common.link import bus as busmod
 
     spec = busmod.resolve("rigsim", channel)
     return dataclasses.replace(spec, origin="rths benchmark", extra=(("rate_hz", rate_hz),))
@@ -79,10 +79,10 @@ def run_benchmark(*, compensators: Sequence[str] | None = None, perturbed: int =
         {"delay_s": 0.025}}``); checked before the first run.
     """
     from controller.compensation import REGISTRY
-    from controller.demo import scenario_path
-    from controller.errors import ConfigError
-    from controller.runner import run_test
-    from controller.testdef import load_test
+    from controller.commands.demo import scenario_path
+    from rths_common.errors import ConfigError
+    from controller.commands.runner import run_test
+    from controller.config.testdef import load_test
 
     names = list(compensators) if compensators else list(REGISTRY)
     for n in names:
@@ -108,7 +108,7 @@ def run_benchmark(*, compensators: Sequence[str] | None = None, perturbed: int =
     if record is not None:
         overrides["hybrid.record"] = str(Path(record).resolve()) if record.lower() != "elcentro" else record
     base_cfg = load_test(scen, overrides)
-    from controller.hybrid_source import build_hybrid_source
+    from controller.config.hybrid_source import build_hybrid_source
 
     build_hybrid_source(base_cfg, scen.parent)  # record/config errors before the first run
     tmp = None

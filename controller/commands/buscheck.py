@@ -21,8 +21,8 @@ from typing import Any
 
 import can
 
-from controller.link.bus import BusSpec
-from controller.link.wire import bus_load, protocol_frames_per_s
+from rths_common.link.bus import BusSpec
+from rths_common.link.wire import bus_load, protocol_frames_per_s
 
 
 @dataclass

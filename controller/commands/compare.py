@@ -17,7 +17,7 @@ are tuned (see ``docs/compare.md``)::
     peak_m = 0.015
 
 Each (compensator, seed) is a full controller run (loop, DBC codec with E2E, safety layer) into its
-own run folder under the output folder; the table holds J1, J2, J3 (``controller.metrics``), the
+own run folder under the output folder; the table holds J1, J2, J3 (``controller.reports.metrics``), the
 phase-plane loop area, the loop's compute time per cycle and the compensator's own ``step()`` time
 (replayed offline on the run's recorded target and measurement, so it times the compensator alone).
 
@@ -45,8 +45,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from controller.errors import ConfigError, RthsError
-from controller.tomlconfig import from_mapping, load_toml, param, set_dotted
+from rths_common.errors import ConfigError, RthsError
+from rths_common.tomlconfig import from_mapping, load_toml, param, set_dotted
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ def parse_compensator_spec(text: str) -> CompensatorSpec:
 
     Examples: ``osi``, ``osi:n_u=3:lambda=0.96``, ``polynomial:order=1``.
     """
-    from controller.cliutil import parse_key_values
+    from rths_common.cliutil import parse_key_values
     from controller.compensation import REGISTRY
 
     name, *items = [p.strip() for p in str(text).split(":")]
@@ -138,7 +138,7 @@ class Scenario:
     path: Path
     test_data: dict
     compare: CompareSection
-    target_cfg: Any | None  # a controller.scenario_targets config, or None (the test has [target])
+    target_cfg: Any | None  # a controller.config.scenario_targets config, or None (the test has [target])
 
     @property
     def name(self) -> str:
@@ -167,7 +167,7 @@ class Scenario:
 
 def load_scenario(path: str | Path) -> Scenario:
     """Load a compare scenario strictly (errors name the key and the file)."""
-    from controller.scenario_targets import scenario_target_from_mapping
+    from controller.config.scenario_targets import scenario_target_from_mapping
 
     path = Path(path)
     data = load_toml(path)
@@ -285,7 +285,7 @@ class _Runner:
     say: Callable[[str], None] = lambda s: None
 
     def spec_for(self, seed: int):
-        from controller.link import bus as busmod
+        from rths_common.link import bus as busmod
 
         if not self.realtime:
             spec = busmod.resolve("rigsim", self.scenario.rig_channel())
@@ -308,11 +308,11 @@ class _Runner:
         return args
 
     def run(self, cfg, run_dir: Path, seed: int, base_dir: Path, progress=None) -> dict[str, Any]:
-        from controller.runner import run_test
+        from controller.commands.runner import run_test
 
         rig = None
         if self.realtime:  # one rig process per run: every run starts from the same rig state
-            from controller.demo import _start_rig
+            from controller.commands.demo import _start_rig
 
             run_dir.parent.mkdir(parents=True, exist_ok=True)
             rig = _start_rig(self.rig_args(seed, cfg.test.rate_hz),
@@ -324,14 +324,14 @@ class _Runner:
                                   run_dir=run_dir)
         finally:
             if rig is not None:
-                from controller.demo import _stop_rig
+                from controller.commands.demo import _stop_rig
 
                 _stop_rig(rig)
         return metrics
 
 
 def _config(scenario: Scenario, overrides: Mapping[str, Any], source: str):
-    from controller.testdef import TestConfig
+    from controller.config.testdef import TestConfig
 
     data = json.loads(json.dumps(scenario.test_data))  # deep copy of plain TOML data
     for key, value in overrides.items():
@@ -342,7 +342,7 @@ def _config(scenario: Scenario, overrides: Mapping[str, Any], source: str):
 def identify_loop(scenario: Scenario, runner: _Runner, work: Path, target_m: np.ndarray | None,
                   *, common: Mapping[str, Any]) -> dict[str, Any]:
     """The ``rths sweep`` identification on the scenario's rig and law; adds ``delay_s_at_target``."""
-    from controller import sweep as sw
+    from controller.commands import sweep as sw
 
     c = scenario.compare
     settings = sw.SweepSettings(amplitude_m=c.sweep_amplitude_m, f1_hz=c.sweep_f1_hz,
@@ -370,7 +370,7 @@ def identify_loop(scenario: Scenario, runner: _Runner, work: Path, target_m: np.
         sw.plot_sweep(result, run_dir / "sweep.png")
     except Exception as err:  # noqa: BLE001 - a plot failure must not lose the comparison
         log.warning("sweep plot failed: %s", err)
-    from controller.cliutil import sanitize
+    from rths_common.cliutil import sanitize
 
     (run_dir / "sweep.json").write_text(json.dumps(sanitize(result), indent=2))
     return result
@@ -395,8 +395,8 @@ def anchor_params(name: str, identified: Mapping[str, Any] | None) -> dict[str, 
 
 def _scenario_target(scenario: Scenario, dt_s: float, work: Path) -> tuple[dict[str, Any] | None, np.ndarray | None]:
     """([target] override pointing at a generated file, samples) or (None, samples of [target])."""
-    from controller import targets as tg
-    from controller.scenario_targets import sdof_record_samples, write_two_column
+    from controller.config import targets as tg
+    from controller.config.scenario_targets import sdof_record_samples, write_two_column
 
     if scenario.target_cfg is not None:
         x = sdof_record_samples(scenario.target_cfg, dt_s, base_dir=scenario.path.parent)
@@ -412,9 +412,9 @@ def _scenario_target(scenario: Scenario, dt_s: float, work: Path) -> tuple[dict[
 
 def _row(spec: CompensatorSpec, seed: int, run_dir: Path, metrics: dict, params: Mapping[str, Any],
          scenario: Scenario, noise_rms_m: float | None, dt_s: float) -> dict[str, Any]:
-    from controller import metrics as mt
-    from controller.safety import RUNNING, STATE_CODE
-    from controller.telemetry import read_telemetry
+    from controller.reports import metrics as mt
+    from controller.runtime.safety import RUNNING, STATE_CODE
+    from controller.runtime.telemetry import read_telemetry
 
     tr = metrics.get("tracking") or {}
     row: dict[str, Any] = {
@@ -498,7 +498,7 @@ def run_compare(scenario: Scenario, *, specs: Sequence[CompensatorSpec] | None =
     common: dict[str, Any] = {"test.clock": "realtime" if realtime else "lockstep", "output.report": False,
                               "output.can_log": "none"}
     common.update(overrides or {})
-    from controller.testdef import TestSection
+    from controller.config.testdef import TestSection
 
     rate_hz = float(common.get("test.rate_hz", scenario.test_data.get("test", {}).get("rate_hz",
                                                                                       TestSection().rate_hz)))
@@ -561,7 +561,7 @@ def run_compare(scenario: Scenario, *, specs: Sequence[CompensatorSpec] | None =
         except Exception as err:  # noqa: BLE001 - a plot failure must not lose the numbers
             log.warning("comparison plots failed: %s", err)
     result["wall_time_s"] = time.monotonic() - t_start
-    from controller.cliutil import sanitize
+    from rths_common.cliutil import sanitize
 
     (out / "compare.json").write_text(json.dumps(sanitize(result), indent=2))
     (out / "compare.md").write_text(compare_markdown(result) + "\n")
@@ -580,9 +580,9 @@ def _identified_summary(identified: Mapping[str, Any] | None) -> dict[str, Any] 
 
 
 def _plots(rows: list[dict[str, Any]], out: Path, scenario: Scenario, dt_s: float) -> list[Path]:
-    from controller import plots
-    from controller.safety import RUNNING, STATE_CODE
-    from controller.telemetry import read_telemetry
+    from controller.reports import plots
+    from controller.runtime.safety import RUNNING, STATE_CODE
+    from controller.runtime.telemetry import read_telemetry
 
     ts, xs, ms, labels, areas = [], [], [], [], []
     for r in rows:

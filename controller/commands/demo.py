@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from controller.errors import RthsError
+from rths_common.errors import RthsError
 
 __all__ = ["DEMO_CASES", "DemoCase", "run_demo", "scenario_path", "scenario_names", "format_summary"]
 
@@ -66,8 +66,8 @@ DEMO_CASES = (DemoCase("uncompensated", "hybrid_vrths_elcentro_none.toml"),
 
 
 def scenario_dir() -> Path:
-    """Folder of the shipped test definitions (package data ``controller/scenarios``)."""
-    return Path(str(importlib.resources.files("controller") / "scenarios"))
+    """Folder of the shipped test definitions (package data ``controller/config/scenarios``)."""
+    return Path(str(importlib.resources.files("controller.config") / "scenarios"))
 
 
 def scenario_names() -> list[str]:
@@ -187,7 +187,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     out_dir:
         Folder for the run folders and ``report.html`` (default ``./demo-<timestamp>``).
     spec:
-        The resolved bus (:class:`controller.link.bus.BusSpec`). For ``rigsim`` the rig runs
+        The resolved bus (:class:`rths_common.link.bus.BusSpec`). For ``rigsim`` the rig runs
         in-process (lockstep); otherwise ``rig-sim run`` is started with ``bus_args``.
     realtime_privileges:
         Ask for SCHED_FIFO etc. in the controller, the rig and a hub the rig starts (all their
@@ -206,9 +206,9 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     overrides:
         Extra dotted-key overrides applied to both test definitions (tests shorten the record).
     """
-    from controller.report import build_comparison_report
-    from controller.runner import run_test
-    from controller.testdef import load_test
+    from controller.reports.report import build_comparison_report
+    from controller.commands.runner import run_test
+    from controller.config.testdef import load_test
 
     t0 = time.monotonic()
     out = Path(out_dir) if out_dir is not None else Path(f"demo-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -222,7 +222,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     for case in cases:
         path = scenario_path(case.scenario)
         cfg = load_test(path, common)
-        from controller.hybrid_source import build_hybrid_source
+        from controller.config.hybrid_source import build_hybrid_source
 
         build_hybrid_source(cfg, path.parent)
         configs.append((case, cfg, path))
@@ -292,7 +292,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
 
 def _placement(cpu: int | None, rig_cpu: int | None, say: Callable[[str], None]) -> tuple[int | None, int | None]:
     """Controller and rig CPUs: never the same one when two are allowed (docs/machine.md)."""
-    from controller.timing import allowed_cpus, default_cpu
+    from rths_common.realtime import allowed_cpus, default_cpu
 
     cpus = allowed_cpus()
     for name, value in (("cpu", cpu), ("rig_cpu", rig_cpu)):
@@ -312,8 +312,8 @@ def _check_machine(configs, *, inproc: bool, probe: bool, duration_s: float, rea
                    force: bool, say: Callable[[str], None]) -> dict[str, Any]:
     """The machine check before anything starts: facts, and in real time the probe of the case with
     the most work (the first compensated one) and its verdict."""
-    from controller.machine_verdict import CANNOT
-    from controller.machine_probe import machine_check
+    from controller.commands.machine_verdict import CANNOT
+    from controller.commands.machine_probe import machine_check
 
     if inproc or not probe:
         check = machine_check(probe=False)

@@ -1,17 +1,17 @@
 """The machine probe: the loop's real per-cycle work at the test's rate for a few seconds, nothing moves.
 
-:func:`run_probe` builds what a test's loop builds — the wire codec (:class:`~controller.link.codec.Link`),
+:func:`run_probe` builds what a test's loop builds — the wire codec (:class:`~rths_common.link.codec.Link`),
 the target source (the numerical substructure of a hybrid test), the configured compensator and
 control law, the safety monitor, a run folder in a throwaway temporary directory — enters the same
-real-time setup as the loop (:func:`controller.timing.enter_realtime`), and runs, on a
-:class:`~controller.timing.DeadlineClock`, one cycle per period as ``ControlLoop._one_cycle`` does:
+real-time setup as the loop (:func:`rths_common.realtime.enter_realtime`), and runs, on a
+:class:`~controller.runtime.timing.DeadlineClock`, one cycle per period as ``ControlLoop._one_cycle`` does:
 classify a ``RIG_Feedback`` frame, target, compensate, control, safety checks, encode an
 ``RTHS_Command``, log both frames and one telemetry row. No bus is opened: feedback frames are
 pre-encoded by a rig-side Link, the measurement comes from a first-order stand-in of the actuator,
 the encoded command goes nowhere.
 
-:func:`machine_check` adds the kernel facts (:mod:`controller.machine`) and the verdict
-(:mod:`controller.machine_verdict`).
+:func:`machine_check` adds the kernel facts (:mod:`controller.commands.machine`) and the verdict
+(:mod:`controller.commands.machine_verdict`).
 """
 from __future__ import annotations
 
@@ -24,11 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from controller import jit
-from controller import machine as mc
-from controller import machine_verdict as mv
-from controller.errors import ConfigError
-from controller.timing import DeadlineClock, enter_realtime, leave_realtime, not_requested
+from rths_common import jit
+from controller.commands import machine as mc
+from controller.commands import machine_verdict as mv
+from rths_common.errors import ConfigError
+from controller.runtime.timing import DeadlineClock
+from rths_common.realtime import enter_realtime, leave_realtime, not_requested
 
 __all__ = ["run_probe", "machine_check", "MachineCheck", "DEFAULT_PROBE_S"]
 
@@ -60,10 +61,10 @@ def run_probe(cfg, base_dir: Path | None = None, *, duration_s: float = DEFAULT_
     """
     from controller.compensation import create as create_compensator
     from controller.control.law import DIAGNOSTIC_KEYS as LAW_KEYS, DisplacementLaw
-    from controller.link.codec import Link, load_database
-    from controller.runner import build_source
-    from controller.safety import RUNNING, STATE_CODE, SafetyMonitor
-    from controller.telemetry import RunFolder
+    from rths_common.link.codec import Link, load_database
+    from controller.commands.runner import build_source
+    from controller.runtime.safety import RUNNING, STATE_CODE, SafetyMonitor
+    from controller.runtime.telemetry import RunFolder
 
     if not 0 < duration_s <= 600:
         raise ConfigError(f"expected 0 < probe duration <= 600 s, got {duration_s:g}", key="probe duration")

@@ -1,7 +1,7 @@
 """The verdict on a machine probe: OK / MARGINAL / CANNOT HOLD <rate>, with the reasons.
 
-:func:`judge` takes what :func:`controller.machine_probe.run_probe` measured (a :class:`ProbeResult`)
-and the kernel facts (:class:`controller.machine.MachineFacts`). The rules follow from the loop's
+:func:`judge` takes what :func:`controller.commands.machine_probe.run_probe` measured (a :class:`ProbeResult`)
+and the kernel facts (:class:`controller.commands.machine.MachineFacts`). The rules follow from the loop's
 requirements and its safety settings; ``docs/machine.md`` derives each threshold. Pure logic, no I/O.
 """
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from controller.machine import MachineFacts, preemption_line
+from controller.commands.machine import MachineFacts, preemption_line
 
 __all__ = ["ProbeResult", "MachineVerdict", "judge", "abort_late_share", "OK", "MARGINAL", "CANNOT",
            "format_probe", "format_verdict"]
@@ -19,7 +19,7 @@ OK, MARGINAL, CANNOT = "OK", "MARGINAL", "CANNOT HOLD"
 
 @dataclass
 class ProbeResult:
-    """What :func:`controller.machine_probe.run_probe` measured (times in microseconds)."""
+    """What :func:`controller.commands.machine_probe.run_probe` measured (times in microseconds)."""
 
     rate_hz: float
     duration_s: float

@@ -13,9 +13,9 @@ from typing import Any
 import can
 import numpy as np
 
-from controller.errors import LinkTimeoutError
-from controller.link.codec import COUNTER_MODULO, Link
-from controller.timing import DeadlineClock
+from rths_common.errors import LinkTimeoutError
+from rths_common.link.codec import COUNTER_MODULO, Link
+from controller.runtime.timing import DeadlineClock
 
 
 @dataclass

@@ -10,15 +10,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from controller import jit, tomlconfig
-from controller.errors import ConfigError
-from controller.link import bus as busmod
-from controller.link.codec import Link, load_database
-from controller.loop import ArrayTarget, ControlLoop, LoopResult, TargetSource
-from controller.safety import STATE_CODE, RUNNING
-from controller.telemetry import RunFolder, export_can_log, read_telemetry
-from controller.testdef import TestConfig, check_parts
-from controller.timing import enter_realtime, leave_realtime, not_requested
+from rths_common import jit, tomlconfig
+from rths_common.errors import ConfigError
+from rths_common.link import bus as busmod
+from rths_common.link.codec import Link, load_database
+from controller.runtime.loop import ArrayTarget, ControlLoop, LoopResult, TargetSource
+from controller.runtime.safety import STATE_CODE, RUNNING
+from controller.runtime.telemetry import RunFolder, export_can_log, read_telemetry
+from controller.config.testdef import TestConfig, check_parts
+from rths_common.realtime import enter_realtime, leave_realtime, not_requested
 
 log = logging.getLogger(__name__)
 
@@ -38,11 +38,11 @@ def make_run_dir(out: Path | None, name: str) -> Path:
 def build_source(cfg: TestConfig, base_dir: Path | None) -> TargetSource:
     dt = 1.0 / cfg.test.rate_hz
     if cfg.test.kind == "tracking":
-        from controller import targets
+        from controller.config import targets
 
         target_cfg = targets.target_from_mapping(cfg.target, source="test file", prefix="target")
         return ArrayTarget(targets.generate(target_cfg, dt, base_dir=base_dir))
-    from controller.hybrid_source import build_hybrid_source
+    from controller.config.hybrid_source import build_hybrid_source
 
     return build_hybrid_source(cfg, base_dir)
 
@@ -57,7 +57,7 @@ def _pct(values: np.ndarray, qs=(50, 99, 99.9)) -> dict[str, float]:
 def compute_metrics(cfg: TestConfig, tel: np.ndarray, result: LoopResult | None, link_stats: dict | None,
                     source: TargetSource | None = None, noise_rms_m: float | None = None) -> dict[str, Any]:
     """metrics.json from the telemetry of a run (also used by ``rths report`` on a killed run)."""
-    from controller import metrics as mt
+    from controller.reports import metrics as mt
 
     dt = 1.0 / cfg.test.rate_hz
     running = tel[tel["state"] == STATE_CODE[RUNNING]]
@@ -100,7 +100,7 @@ def compute_metrics(cfg: TestConfig, tel: np.ndarray, result: LoopResult | None,
     if source is not None and hasattr(source, "metrics"):
         out["rths"] = source.metrics(running)
     if result is not None and (result.stalls or result.injection):
-        from controller.ridethrough import stall_metrics
+        from controller.reports.ridethrough import stall_metrics
 
         arrays = source.arrays() if source is not None and hasattr(source, "arrays") else None
         out["ride_through"] = stall_metrics(tel, result.events, dt, substructure=arrays,
@@ -116,8 +116,8 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
              machine: dict[str, Any] | None = None) -> tuple[Path, dict[str, Any]]:
     """Run one test; returns the run folder and its metrics. Expected errors raise before anything moves.
 
-    ``cpu`` pins the real-time loop (default: the last allowed CPU, :func:`controller.timing.default_cpu`).
-    ``machine`` is a machine check already made (:meth:`controller.machine_probe.MachineCheck.as_dict`,
+    ``cpu`` pins the real-time loop (default: the last allowed CPU, :func:`rths_common.realtime.default_cpu`).
+    ``machine`` is a machine check already made (:meth:`controller.commands.machine_probe.MachineCheck.as_dict`,
     with its probe and verdict); without one a real-time run records the kernel facts only.
     """
     db = load_database(dbc)
@@ -136,8 +136,8 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
             "start_wall_time": time.time(), "python": platform.python_version(), "host": platform.node(),
             "numerical_kernels": jit.status()}
     if machine is None and cfg.test.clock == "realtime":
-        from controller.machine_probe import MachineCheck
-        from controller.machine import read_facts
+        from controller.commands.machine_probe import MachineCheck
+        from controller.commands.machine import read_facts
 
         machine = MachineCheck(facts=read_facts()).as_dict()
     if machine is not None:
@@ -145,11 +145,11 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
     run.write_json("run.json", meta)
     bus = busmod.open_bus(bus_spec)
     if bus_spec.interface == busmod.HUB:
-        from controller.link.hub import read_status
+        from rths_common.link.hub import read_status
 
         meta["relay"] = read_status(bus_spec.hub_port)
-    from controller.buscheck import check_bus
-    from controller.errors import BusError
+    from controller.commands.buscheck import check_bus
+    from rths_common.errors import BusError
 
     chk = check_bus(bus_spec, bus, rate_hz=cfg.test.rate_hz, expected_bitrate=cfg.test.bitrate_bit_per_s)
     meta["interface_check"] = chk.as_dict()
@@ -187,7 +187,7 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
         source.save(path)
     if cfg.output.report:
         try:
-            from controller.report import build_report
+            from controller.reports.report import build_report
 
             build_report(path)
         except ImportError:  # pragma: no cover - report module not installed in a minimal build

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
-from controller.safety import RUNNING, STATE_CODE
-from controller.telemetry import read_telemetry
+from controller.runtime.safety import RUNNING, STATE_CODE
+from controller.runtime.telemetry import read_telemetry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +72,7 @@ def frequency_response(target_m: np.ndarray, measured_m: np.ndarray, dt_s: float
 
 def analyse(run_dir: Path, settings: SweepSettings, rate_hz: float) -> dict[str, Any]:
     from controller.compensation import fit_three_pole_model
-    from controller.metrics import tracking_delay_s
+    from controller.reports.metrics import tracking_delay_s
 
     tel = read_telemetry(run_dir)
     run = tel[tel["state"] == STATE_CODE[RUNNING]]

@@ -19,8 +19,8 @@ from controller.compensation.model_based import (ModelBasedFeedforward, fit_thre
 from controller.compensation.none import NoCompensation
 from controller.compensation.osi import OnlineSystemIdentification
 from controller.compensation.polynomial import PolynomialExtrapolation
-from controller.errors import ConfigError
-from controller.tomlconfig import describe as _describe_config
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import describe as _describe_config
 
 REGISTRY: dict[str, type[Compensator]] = {
     cls.name: cls
@@ -33,7 +33,7 @@ REGISTRY: dict[str, type[Compensator]] = {
 def create(name: str, dt_s: float, params: Mapping[str, Any] | None = None) -> Compensator:
     """The compensator registered as ``name``, with sub-step ``dt_s`` and ``params``.
 
-    Raises :class:`~controller.errors.ConfigError` for an unknown name (listing the registered
+    Raises :class:`~rths_common.errors.ConfigError` for an unknown name (listing the registered
     ones), an unknown parameter (listing the allowed ones) or a value out of range.
     """
     try:

@@ -1,4 +1,4 @@
-"""OSI's per-sub-step arithmetic as loops over arrays, compiled by numba (controller/jit.py).
+"""OSI's per-sub-step arithmetic as loops over arrays, compiled by numba (rths_common/jit.py).
 
 The same equations as :meth:`OnlineSystemIdentification._update_numpy` and the Eq. (4)-(6) lines of
 ``step``, written element by element so that numba turns them into a few hundred machine

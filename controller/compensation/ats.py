@@ -8,8 +8,8 @@ from scipy import signal
 
 from controller.compensation._discrete import SosFilter, backward_difference_weights
 from controller.compensation.base import Compensator, _InputGuard, finite_or
-from controller.errors import ConfigError
-from controller.tomlconfig import param
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,7 +8,7 @@ returns it to initial rest (scipy.signal filter-state contract): after ``reset()
 sequence gives bit-identical outputs.
 
 Parameters of every compensator are declared once, as a frozen dataclass ``Params`` whose fields use
-:func:`controller.tomlconfig.param` (unit, range, doc). The same declaration validates keyword
+:func:`rths_common.tomlconfig.param` (unit, range, doc). The same declaration validates keyword
 arguments, TOML tables and produces ``--help`` text (:func:`controller.compensation.describe`).
 
 Input policy, common to every compensator (documented in docs/compensators.md):
@@ -26,8 +26,8 @@ import math
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
-from controller.errors import ConfigError
-from controller.tomlconfig import from_mapping
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import from_mapping
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,13 +44,13 @@ class Compensator(ABC):
         Control sub-step in s (the period at which :meth:`step` is called), > 0 and finite.
     **params:
         Compensator parameters, the fields of the class's ``Params`` dataclass. Unknown names or
-        values outside their range raise :class:`~controller.errors.ConfigError` naming the
+        values outside their range raise :class:`~rths_common.errors.ConfigError` naming the
         parameter and its allowed range.
     """
 
     #: Registry name (``"osi"``, ``"polynomial"``...).
     name: ClassVar[str] = ""
-    #: Frozen dataclass declaring the parameters with :func:`controller.tomlconfig.param`.
+    #: Frozen dataclass declaring the parameters with :func:`rths_common.tomlconfig.param`.
     Params: ClassVar[type] = NoParams
     #: The fixed diagnostic keys, in order (one telemetry column each).
     DIAGNOSTIC_KEYS: ClassVar[tuple[str, ...]] = ("delta_u_m", "healthy")

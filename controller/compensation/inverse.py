@@ -5,8 +5,8 @@ import dataclasses
 import math
 
 from controller.compensation.base import Compensator, _InputGuard, finite_or
-from controller.errors import ConfigError
-from controller.tomlconfig import param
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 
 
 @dataclasses.dataclass(frozen=True)

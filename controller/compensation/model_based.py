@@ -9,8 +9,8 @@ import numpy as np
 
 from controller.compensation._discrete import backward_difference_weights
 from controller.compensation.base import Compensator, _InputGuard, finite_or
-from controller.errors import ConfigError
-from controller.tomlconfig import param
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 
 # Default model: a 10 ms first-order lag times a 50 Hz, zeta 0.7 second-order servo, i.e. about
 # 14.5 ms of low-frequency delay (10 ms + 2*zeta/wn). A placeholder: fit your rig (`rths sweep`).
@@ -147,7 +147,7 @@ def fit_three_pole_model(freq_hz: np.ndarray, frf_complex: np.ndarray, *,
     p = [b0, a2, a1, a0]: b0 − a2 G s² − a1 G s − a0 G = G s³, real and imaginary parts stacked.
     The Sanathanan–Koerner iteration divides each equation by |D_prev(jω)| so that the fit
     minimizes the relative output error instead of the error weighted by |D|.
-    Raises :class:`~controller.errors.ConfigError` for unusable data.
+    Raises :class:`~rths_common.errors.ConfigError` for unusable data.
     """
     f = np.asarray(freq_hz, dtype=float).ravel()
     g = np.asarray(frf_complex, dtype=complex).ravel()

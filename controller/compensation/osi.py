@@ -13,12 +13,12 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
-from controller import jit
+from rths_common import jit
 from controller.compensation import _osi_kernels as kern
 from controller.compensation._discrete import SosFilter
 from controller.compensation.base import Compensator, _InputGuard
-from controller.errors import ConfigError
-from controller.tomlconfig import param
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 
 _ENGAGED = 1
 _FALLBACK = 0
@@ -199,7 +199,7 @@ class OnlineSystemIdentification(Compensator):
         self._gain_vec = np.zeros(self._npar)
         self._tmp = np.zeros((self._npar, self._npar))
         self._phi_upd = np.zeros(self._npar)
-        # flat views for the compiled kernels (None: the numpy code runs, controller/jit.py)
+        # flat views for the compiled kernels (None: the numpy code runs, rths_common/jit.py)
         self._theta_f = self._theta.reshape(-1)
         self._theta_prev_f = self._theta_prev.reshape(-1)
         self._theta_blend_f = self._theta_blend.reshape(-1)

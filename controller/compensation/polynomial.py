@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 
 from controller.compensation.base import Compensator, _InputGuard, finite_or
-from controller.tomlconfig import param
+from rths_common.tomlconfig import param
 
 
 def lagrange_extrapolation_coefficients(order: int, r: float) -> np.ndarray:

@@ -44,12 +44,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 from controller.substructure.ground_motions import ELCENTRO, GroundMotion, load_motion, transform
 from controller.substructure.hybrid import HybridSubstructure
 from controller.substructure.models import StructureConfig, build_model
 from controller.substructure.reference import ReferenceSolution
-from controller.tomlconfig import from_mapping, param
+from rths_common.tomlconfig import from_mapping, param
 
 __all__ = ["HybridConfig", "HybridSource", "build_hybrid_source", "hybrid_config_from_mapping",
            "load_record", "SUBSTRUCTURE_NPZ"]
@@ -119,7 +119,7 @@ def load_record(cfg: HybridConfig, base_dir: Path | None) -> GroundMotion:
 
 
 class HybridSource:
-    """A :class:`~controller.loop.TargetSource` that runs the numerical substructure.
+    """A :class:`~controller.runtime.loop.TargetSource` that runs the numerical substructure.
 
     Parameters
     ----------
@@ -201,7 +201,7 @@ class HybridSource:
         noise floor ``100·σ_noise/σ(x_t)``, and how much of the test was completed. Criteria that
         do not apply (J6–J9 for fewer than 3 floors, the floor without a noise figure) are omitted.
         """
-        from controller import metrics as mt
+        from controller.reports import metrics as mt
 
         n = min(len(running), self.n_cycles)
         out: dict[str, Any] = {"completed_steps": int(self.sub.step_index), "n_steps": int(self.sub.n_steps),

@@ -26,8 +26,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from controller.errors import ConfigError
-from controller.tomlconfig import from_mapping, param
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import from_mapping, param
 
 __all__ = ["SdofRecordTarget", "SCENARIO_TARGET_KINDS", "scenario_target_from_mapping", "sdof_response_m",
            "sdof_record_samples", "write_two_column"]
@@ -49,7 +49,7 @@ class SdofRecordTarget:
     taper_s: float = param(1.0, unit="s", ge=0.0, doc="raised-cosine fade in/out")
 
 
-#: kind name -> configuration class (kinds that ``controller.targets`` does not have).
+#: kind name -> configuration class (kinds that ``controller.config.targets`` does not have).
 SCENARIO_TARGET_KINDS: dict[str, type] = {"sdof_record": SdofRecordTarget}
 
 
@@ -89,7 +89,7 @@ def sdof_record_samples(cfg: SdofRecordTarget, dt_s: float, *, base_dir: str | P
     ``peak_m`` and tapered.
     """
     from controller.substructure.ground_motions import load_motion
-    from controller.targets import apply_taper
+    from controller.config.targets import apply_taper
 
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise ConfigError(f"expected dt_s > 0 s, got {dt_s!r}", key="dt_s")
@@ -113,7 +113,7 @@ def sdof_record_samples(cfg: SdofRecordTarget, dt_s: float, *, base_dir: str | P
 
 
 def write_two_column(path: str | Path, disp_m: np.ndarray, dt_s: float, *, header: str = "") -> Path:
-    """Write ``time_s, disp_m`` (the ``file`` target format of :mod:`controller.targets`)."""
+    """Write ``time_s, disp_m`` (the ``file`` target format of :mod:`controller.config.targets`)."""
     path = Path(path)
     t = np.arange(disp_m.size) * dt_s
     lines = [f"# {line}" for line in header.splitlines()] + ["time_s,disp_m"]

@@ -26,8 +26,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from controller.errors import ConfigError, RecordError
-from controller.tomlconfig import from_mapping, param
+from rths_common.errors import ConfigError, RecordError
+from rths_common.tomlconfig import from_mapping, param
 
 _STROKE_M = 1.0  # sanity bound for configured amplitudes (no actuator in scope has a 2 m stroke)
 

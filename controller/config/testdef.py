@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from controller.control.law import ControlConfig
-from controller.errors import ConfigError
-from controller.link.wire import bus_load, protocol_frames_per_s
-from controller.tomlconfig import from_mapping, load_toml, param, set_dotted
+from rths_common.errors import ConfigError
+from rths_common.link.wire import bus_load, protocol_frames_per_s
+from rths_common.tomlconfig import from_mapping, load_toml, param, set_dotted
 
 TEST_KINDS = ("tracking", "hybrid")
 CLOCKS = ("realtime", "lockstep")
@@ -122,7 +122,7 @@ class TestConfig:
     output: OutputSection = field(default_factory=OutputSection)
     faults: tuple[dict, ...] = param(default_factory=tuple,
                                      doc="controller-side faults to inject ([[faults]] kind = stall, "
-                                         "late_feedback or jitter; see controller.faultinject)")
+                                         "late_feedback or jitter; see controller.runtime.faultinject)")
 
     def validate(self) -> None:
         if self.test.kind == "tracking" and not self.target:
@@ -146,7 +146,7 @@ def load_test(path: str | Path, overrides: Mapping[str, Any] | None = None,
     """Load a test file with environment and command-line overrides (dotted keys).
 
     ``faults`` (``rths run --fault KIND:k=v,...``) are appended to the file's ``[[faults]]``."""
-    from controller.faultinject import parse_cycle_fault
+    from controller.runtime.faultinject import parse_cycle_fault
 
     data = load_toml(path)
     if faults:
@@ -172,7 +172,7 @@ def load_test(path: str | Path, overrides: Mapping[str, Any] | None = None,
 def check_parts(cfg: TestConfig, source: str) -> None:
     """Build the target, the control law and the compensator once, so that their parameter errors
     name the test file and come before anything is opened or written."""
-    from controller import targets
+    from controller.config import targets
     from controller.compensation import create
     from controller.control.law import DisplacementLaw
 
@@ -190,10 +190,10 @@ def check_parts(cfg: TestConfig, source: str) -> None:
                               f"(it is precomputed at rate_hz: split a longer test)", source=source,
                               key="target.duration_s" if "duration_s" in cfg.target else "target")
     else:
-        from controller.hybrid_source import hybrid_config_from_mapping
+        from controller.config.hybrid_source import hybrid_config_from_mapping
 
         hybrid_config_from_mapping(cfg.hybrid, source=source)
-    from controller.faultinject import faults_from_tables
+    from controller.runtime.faultinject import faults_from_tables
 
     faults_from_tables(cfg.faults, source)
     for prefix, build in (("control", lambda: DisplacementLaw(cfg.control, dt)),

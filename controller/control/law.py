@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 from controller.control.mcs import MCS
 from controller.control.pid import ANTI_WINDUP, PID
-from controller.errors import ConfigError
-from controller.tomlconfig import param
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 
 #: Law names accepted by :class:`ControlConfig` ``law``.
 LAWS = ("pid", "mcs_pid", "direct")

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 #: Stoten's standard ratio: β = α · 0.1 s ("β = α/10" with α in 1/(V² s) and β in 1/V²).
 BETA_RATIO_S = 0.1

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 #: Anti-windup strategies accepted by :class:`PID`.
 ANTI_WINDUP = ("clamp", "back_calculation", "none")

@@ -41,7 +41,7 @@ COLORS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:b
 TARGET_STYLE = {"color": "k", "lw": 1.0, "label": "target"}
 # the reference solution is drawn wide and grey under the runs, so that it shows where they match it
 REF_STYLE = {"color": "0.35", "lw": 2.2, "alpha": 0.6, "label": "reference"}
-# Shading of the states that are not RUNNING (codes of controller.safety.STATE_CODE).
+# Shading of the states that are not RUNNING (codes of controller.runtime.safety.STATE_CODE).
 _STATE_SHADE = {2: ("0.85", "ramp in"), 4: ("0.85", "ramp out"), 6: ("mistyrose", "abort")}
 
 
@@ -294,7 +294,7 @@ def phase_plane(path, target_m, measured_m, *, labels: Sequence[str] | None = No
     """Measured vs target displacement (seed Fig. 6): a lagging actuator draws a loop, a matched one a line.
 
     ``target_m`` and ``measured_m`` may be lists, one pair per run (e.g. without and with compensation).
-    ``loop_areas`` (normalized loop area, :func:`controller.metrics.loop_area`) go into the legend.
+    ``loop_areas`` (normalized loop area, :func:`controller.reports.metrics.loop_area`) go into the legend.
     """
     ms = _as_list(measured_m)
     xs = _as_list(target_m)

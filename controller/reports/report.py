@@ -1,6 +1,6 @@
 """The report of a test run: plots/*.png and one self-contained report.html per run folder.
 
-:func:`build_report` reads a run folder (layout in :mod:`controller.telemetry`) and writes
+:func:`build_report` reads a run folder (layout in :mod:`controller.runtime.telemetry`) and writes
 ``plots/*.png`` and ``report.html`` into it; :func:`build_comparison_report` puts several runs side
 by side (e.g. without and with compensation). The HTML embeds every PNG as a base64 data URI and its
 CSS inline: one file to mail or archive, no external assets, no JavaScript.
@@ -9,7 +9,7 @@ The reader is tolerant, because the report matters most when a run went wrong: a
 telemetry record is dropped, a missing ``metrics.json`` (the run was killed) is replaced by what can
 be computed from the telemetry and the report says "run did not finish", a missing or damaged
 ``substructure.npz`` only drops the hybrid figures, and a figure that fails is named in the report
-instead of stopping it. Figures are drawn by :mod:`controller.plots`; this module does the reading,
+instead of stopping it. Figures are drawn by :mod:`controller.reports.plots`; this module does the reading,
 the numbers and the layout.
 """
 from __future__ import annotations
@@ -27,15 +27,15 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from controller import metrics as _metrics
-from controller import telemetry as _tel
+from controller.reports import metrics as _metrics
+from controller.runtime import telemetry as _tel
 
 __all__ = ["RunData", "load_run", "build_report", "build_comparison_report"]
 
 log = logging.getLogger(__name__)
 
 try:  # the state codes of the safety state machine (the telemetry "state" column)
-    from controller.safety import STATES
+    from controller.runtime.safety import STATES
 except Exception:  # noqa: BLE001 - a report of a crashed run must not depend on the rest importing
     STATES = ("IDLE", "ARMED", "RAMP_IN", "RUNNING", "RAMP_OUT", "DONE", "ABORT")
 RUNNING_CODE = STATES.index("RUNNING")
@@ -309,7 +309,7 @@ def _comp_columns(run: RunData) -> dict:
 
 def _run_figures(run: RunData, plots_dir: Path, problems: list) -> list[Figure]:
     """Every figure of one run that its data allows; failures go to ``problems``."""
-    from controller import plots
+    from controller.reports import plots
 
     figs: list[Figure] = []
 
@@ -369,7 +369,7 @@ def _substructure_figures(runs: Sequence[RunData], labels: Sequence[str], plots_
 
     Figures are handed to ``make(name, caption, draw)``, which collects them.
     """
-    from controller import plots
+    from controller.reports import plots
 
     have = [(r, lab) for r, lab in zip(runs, labels) if r.substructure is not None]
     if not have:
@@ -524,7 +524,7 @@ def _page(title: str, body: list[str]) -> str:
     now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>\n"
-            + "\n".join(body) + f"\n<p class=\"meta\">Report written {now} by controller.report.</p>"
+            + "\n".join(body) + f"\n<p class=\"meta\">Report written {now} by controller.reports.report.</p>"
             "\n</body></html>\n")
 
 
@@ -559,7 +559,7 @@ def _setup_line(run: RunData) -> str:
 
 
 def _machine_rows(info: dict) -> list[list[Any]]:
-    """The machine check and real-time setup recorded in run.json (controller.machine_probe)."""
+    """The machine check and real-time setup recorded in run.json (controller.commands.machine_probe)."""
     machine = info.get("machine") or {}
     facts = machine.get("facts") or {}
     probe = machine.get("probe") or {}
@@ -650,7 +650,7 @@ def build_report(run_dir: Path) -> Path:
     faults = m.get("faults") or []
     body.append(_table(["#", "fault"], [[i + 1, _fmt(f)] for i, f in enumerate(faults)],
                        row_class=["bad"] * len(faults)) if faults else "<p>No faults.</p>")
-    from controller.report_stalls import section as stalls_section
+    from controller.reports.report_stalls import section as stalls_section
 
     body += stalls_section(m.get("ride_through"), run.column, plots_dir, problems, _img, _table)
     body.append("<h2>Events</h2>")
@@ -701,7 +701,7 @@ def build_comparison_report(run_dirs: Sequence[Path], labels: Sequence[str], out
     runs with ``substructure.npz``, floors and coupling force vs the reference solution (of the
     first such run). PNGs go to ``<out_html stem>_plots/`` beside ``out_html``.
     """
-    from controller import plots
+    from controller.reports import plots
 
     if len(run_dirs) != len(labels):
         raise ValueError(f"expected one label per run folder, got {len(labels)} labels for "

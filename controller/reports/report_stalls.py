@@ -1,6 +1,6 @@
 """The "Stalls and late feedback" section of a run report: what each stall did, with a zoom plot.
 
-Reads the ``ride_through`` part of metrics.json (:mod:`controller.ridethrough`) and the telemetry;
+Reads the ``ride_through`` part of metrics.json (:mod:`controller.reports.ridethrough`) and the telemetry;
 writes ``plots/stalls.png`` (target and measured displacement, and the tracking error, around up to
 four stalls, strongest first). The HTML helpers are the report's own, passed in.
 """
@@ -19,7 +19,7 @@ from matplotlib.figure import Figure  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from controller.ridethrough import describe_stall  # noqa: E402
+from controller.reports.ridethrough import describe_stall  # noqa: E402
 
 MAX_PLOTTED = 4
 MAX_LISTED = 20

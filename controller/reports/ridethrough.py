@@ -30,7 +30,7 @@ BEFORE_S = 0.5
 AFTER_S = 1.0
 SETTLED_S = 0.05
 MAX_LISTED = 20  # stalls described one by one in metrics.json besides the injected ones
-RUNNING_CODE = 3  # controller.safety.STATE_CODE["RUNNING"] (kept literal: no import of the loop side)
+RUNNING_CODE = 3  # controller.runtime.safety.STATE_CODE["RUNNING"] (kept literal: no import of the loop side)
 
 
 def _recovery_s(abs_err: np.ndarray, thr: float, n_settled: int, dt_s: float) -> float | None:
@@ -51,7 +51,7 @@ def _floor_windows(sub: Mapping[str, np.ndarray], j: int, n_before: int, n_after
     n_sub = int(np.asarray(sub.get("n_sub", 1)))
     if floors.ndim == 1:
         floors, ref = floors[:, None], ref[:, None]
-    k = (j + 1) // n_sub  # target j is sub-step j + 1 (controller.hybrid_source)
+    k = (j + 1) // n_sub  # target j is sub-step j + 1 (controller.config.hybrid_source)
     steps = floors.shape[0]
     lo, hi = max(0, k - max(1, n_before // n_sub)), min(steps, k + max(1, n_after // n_sub))
     if k >= steps or lo >= k:

@@ -31,7 +31,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 KINDS = ("stall", "late_feedback", "jitter")
 # key -> (type, required, default); "seed" None = the test's seed

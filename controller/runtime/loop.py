@@ -25,14 +25,14 @@ from typing import Any, Callable, Protocol
 import can
 import numpy as np
 
-from controller import safety as sf
+from controller.runtime import safety as sf
 from controller.compensation import create as create_compensator
 from controller.control.law import DIAGNOSTIC_KEYS as LAW_DIAGNOSTIC_KEYS, DisplacementLaw
-from controller.faultinject import CycleInjector, faults_from_tables
-from controller.link import codec
-from controller.telemetry import RunFolder
-from controller.testdef import TestConfig
-from controller.timing import DeadlineClock
+from controller.runtime.faultinject import CycleInjector, faults_from_tables
+from rths_common.link import codec
+from controller.runtime.telemetry import RunFolder
+from controller.config.testdef import TestConfig
+from controller.runtime.timing import DeadlineClock
 
 log = logging.getLogger(__name__)
 

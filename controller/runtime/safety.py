@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from controller.testdef import SafetySection
+from controller.config.testdef import SafetySection
 
 IDLE, ARMED, RAMP_IN, RUNNING, RAMP_OUT, DONE, ABORT = (
     "IDLE", "ARMED", "RAMP_IN", "RUNNING", "RAMP_OUT", "DONE", "ABORT")

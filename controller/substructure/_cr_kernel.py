@@ -1,4 +1,4 @@
-"""The Chen–Ricles step as loops over small arrays, compiled by numba (controller/jit.py).
+"""The Chen–Ricles step as loops over small arrays, compiled by numba (rths_common/jit.py).
 
 The same arithmetic as :meth:`ChenRicles._complete_step_numpy`, one element at a time: numba turns
 it into ~100 machine instructions where the numpy version makes twelve calls of 1.5–5 µs each on

@@ -21,7 +21,7 @@ from typing import Iterable
 
 import numpy as np
 
-from controller.errors import RecordError
+from rths_common.errors import RecordError
 
 __all__ = ["G_M_PER_S2", "GroundMotion", "parse_at2", "parse_two_column", "read_at2",
            "read_two_column", "load_motion", "transform", "resample", "summary", "ELCENTRO"]

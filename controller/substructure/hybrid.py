@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 from controller.substructure.ground_motions import GroundMotion, resample
 from controller.substructure.integrators import INTEGRATORS, make_integrator
 from controller.substructure.models import LinearModel, PartitionedModel, StructureConfig, build_model

@@ -19,8 +19,8 @@ import math
 import numpy as np
 import scipy.linalg
 
-from controller import jit
-from controller.errors import ConfigError
+from rths_common import jit
+from rths_common.errors import ConfigError
 from controller.substructure import _cr_kernel
 from controller.substructure.models import LinearModel
 

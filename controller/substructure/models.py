@@ -20,8 +20,8 @@ from typing import Sequence
 import numpy as np
 import scipy.linalg
 
-from controller.errors import ConfigError
-from controller.tomlconfig import param
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 
 __all__ = [
     "LinearModel", "Specimen", "PartitionedModel", "shear_stiffness", "rayleigh_damping",

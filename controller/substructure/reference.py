@@ -15,7 +15,7 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 from controller.substructure.models import LinearModel, PartitionedModel
 
 __all__ = ["ReferenceSolution", "foh_matrices", "reference_response"]

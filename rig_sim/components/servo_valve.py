@@ -7,8 +7,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from controller.errors import ConfigError
-from controller.tomlconfig import param
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 from rig_sim.components._check import validated
 from rig_sim.components._lti import second_order_zoh
 

@@ -10,7 +10,7 @@ import math
 import random
 from dataclasses import dataclass
 
-from controller.tomlconfig import param
+from rths_common.tomlconfig import param
 from rig_sim.components._check import validated
 from rig_sim.components._lti import second_order_zoh
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from controller.tomlconfig import param
+from rths_common.tomlconfig import param
 from rig_sim.components._check import validated
 
 

@@ -7,10 +7,10 @@ Precedence, resolved once at start:
    variables, ``CAN_CONFIG``, ``~/.canrc`` or ``can.ini`` contexts (``--can-context``);
 3. the embedded default: SocketCAN ``vcan0`` if the kernel has it, otherwise the host bus
    (``hostbus``: AF_UNIX datagrams between the processes of this host, no relay process, see
-   :mod:`controller.link.hostbus`), channel ``$RTHS_HOSTBUS_CHANNEL`` or ``rths``.
+   :mod:`rths_common.link.hostbus`), channel ``$RTHS_HOSTBUS_CHANNEL`` or ``rths``.
 
 ``--interface hub`` names the loopback hub (python-can-remote bound to 127.0.0.1, started on demand,
-see :mod:`controller.link.hub`), the default before the host bus. Nothing binds or sends anywhere but
+see :mod:`rths_common.link.hub`), the default before the host bus. Nothing binds or sends anywhere but
 loopback or the host unless the user names a real interface.
 """
 from __future__ import annotations
@@ -25,7 +25,7 @@ from typing import Any
 import can
 import can.util
 
-from controller.errors import BusError
+from rths_common.errors import BusError
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ class BusSpec:
         if self.interface == HUB:
             return f"loopback hub ws://127.0.0.1:{self.hub_port}/ ({self.origin})"
         if self.interface == HOSTBUS:
-            from controller.link.hostbus_channel import channel_directory
+            from rths_common.link.hostbus_channel import channel_directory
 
             try:
                 where = str(channel_directory(self.channel or DEFAULT_HOSTBUS_CHANNEL))
@@ -107,7 +107,7 @@ def hostbus_channel_from_env(default: str = DEFAULT_HOSTBUS_CHANNEL) -> str:
     raw = os.environ.get(HOSTBUS_CHANNEL_ENV)
     if raw is None or raw == "":
         return default
-    from controller.link.hostbus_channel import channel_directory
+    from rths_common.link.hostbus_channel import channel_directory
 
     try:
         channel_directory(raw)
@@ -171,7 +171,7 @@ def _python_can_config(context: str | None) -> dict[str, Any] | None:
 def open_bus(spec: BusSpec, *, receive_own_messages: bool = False) -> can.BusABC:
     """Open the bus of ``spec``; for the hub, start it first if nobody has. Errors are BusError."""
     if spec.interface == HUB:
-        from controller.link import hub
+        from rths_common.link import hub
 
         return hub.open_client(spec.hub_port)
     kwargs: dict[str, Any] = dict(spec.extra)

@@ -8,7 +8,7 @@ E2E profile 2 is defined by ``cantools.autosar`` (CRC-8/AUTOSAR over bytes 1..7 
 ID, which the DBC gives as the message attribute ``E2E_DataID``). The alive counter is the 4-bit signal
 ``e2e_counter`` in the low nibble of byte 1, the CRC the signal ``e2e_crc`` in byte 0.
 
-Per message, :class:`Link` compiles a codec from the DBC once (:mod:`controller.link.compiled`: shifts,
+Per message, :class:`Link` compiles a codec from the DBC once (:mod:`rths_common.link.compiled`: shifts,
 masks and a CRC table, bit-exact to cantools and tested against it); a message it cannot compile
 (big-endian, multiplexed, float signals, not 8 bytes) goes through cantools itself.
 """
@@ -25,8 +25,8 @@ import can
 import cantools
 from cantools.autosar import apply_profile2_crc, check_profile2_crc
 
-from controller.errors import DbcError
-from controller.link.compiled import CompiledMessage, describe_bad_value, unsupported_reason
+from rths_common.errors import DbcError
+from rths_common.link.compiled import CompiledMessage, describe_bad_value, unsupported_reason
 
 log = logging.getLogger(__name__)
 

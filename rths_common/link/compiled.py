@@ -5,7 +5,7 @@ copy of the payload per call (~15-20 µs here). For the messages it can handle, 
 turns the cantools ``Message``/``Signal`` objects (start bit, length, byte order, signedness, scale,
 offset, minimum, maximum, value table) into two straight-line Python functions, generated once: decode
 is one ``int.from_bytes`` plus one shift and mask per signal, encode one scale, range check and shift per
-signal; the E2E CRC is a table look-up (:mod:`controller.link.e2e_table`). The generated text holds only
+signal; the E2E CRC is a table look-up (:mod:`rths_common.link.e2e_table`). The generated text holds only
 integer literals and ``repr`` of signal names; every cantools number (scale, offset, bounds) is passed
 as an object, so types and bits are cantools' own. ``CompiledMessage.source`` shows the code.
 
@@ -35,7 +35,7 @@ from typing import Any, Callable, Iterable, Mapping
 from cantools.database.conversion import (BaseConversion, IdentityConversion, LinearConversion,
                                           LinearIntegerConversion, NamedSignalConversion)
 
-from controller.link.e2e_table import FRAME_BYTES, profile2_crc8, profile2_tables
+from rths_common.link.e2e_table import FRAME_BYTES, profile2_crc8, profile2_tables
 
 _KINDS = (IdentityConversion, LinearConversion, LinearIntegerConversion)
 _NUMBER = (int, float)  # what cantools encodes as a number (bool included; str and others are not)

@@ -51,8 +51,8 @@ from typing import Any
 import can
 from can.typechecking import CanFilters
 
-from controller.link import hostbus_frame as frame
-from controller.link.hostbus_channel import (channel_directory, default_root, pid_alive,
+from rths_common.link import hostbus_frame as frame
+from rths_common.link.hostbus_channel import (channel_directory, default_root, pid_alive,
                                              private_directory)
 
 log = logging.getLogger(__name__)

@@ -1,7 +1,7 @@
 """The embedded loopback hub: a python-can-remote server on 127.0.0.1 with a virtual bus behind it.
 
 Programs call :func:`ensure_hub` before connecting. If nothing listens on the port, a hub process is
-started (``python -m controller.link.hub``), in its own session so that a Ctrl-C in the terminal reaches
+started (``python -m rths_common.link.hub``), in its own session so that a Ctrl-C in the terminal reaches
 the programs, not the hub. The hub counts its clients and exits by itself once the last one has left
 (after a short grace, so that a program starting right behind another finds it still there), or if
 nobody connects at all within the start-up grace. It binds 127.0.0.1 only.
@@ -30,8 +30,8 @@ from pathlib import Path
 
 import can
 
-from controller.errors import BusError
-from controller.timing import HUB_PRIORITY, enter_realtime, not_requested
+from rths_common.errors import BusError
+from rths_common.realtime import HUB_PRIORITY, enter_realtime, not_requested
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ def ensure_hub(port: int, *, start_timeout_s: float = 10.0) -> None:
         return
     log.info("starting loopback hub on %s", url(port))
     subprocess.Popen(
-        [sys.executable, "-m", "controller.link.hub", "--port", str(port)],
+        [sys.executable, "-m", "rths_common.link.hub", "--port", str(port)],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         start_new_session=True, close_fds=True)
     deadline = time.monotonic() + start_timeout_s
@@ -213,7 +213,7 @@ def serve(port: int, *, idle_exit_s: float = 1.5, startup_grace_s: float = 15.0,
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m controller.link.hub",
+        prog="python -m rths_common.link.hub",
         description="Loopback CAN hub (python-can-remote on 127.0.0.1, virtual bus behind it). "
                     "Started on demand by rths and rig-sim; exits when its last client leaves.")
     parser.add_argument("--port", type=int, default=54701)

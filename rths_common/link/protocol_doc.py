@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import cantools
 
-from controller.link.codec import SENDER, _data_id
+from rths_common.link.codec import SENDER, _data_id
 
 _SEND_TYPE = {"Cyclic": "cyclic", "Event": "event", "CyclicAndEvent": "cyclic + on change"}
 

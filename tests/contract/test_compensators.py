@@ -14,7 +14,7 @@ import pytest
 
 from controller.compensation import REGISTRY, Compensator, create, describe, help_text
 from controller.compensation.toy import ToyActuator, earthquake_like_target, simulate
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 DT_S = 1e-3
 NAMES = sorted(REGISTRY)

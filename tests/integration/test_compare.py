@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller import compare as cmp
-from controller.demo import scenario_dir
-from controller.safety import RUNNING, STATE_CODE
-from controller.telemetry import read_telemetry
+from controller.commands import compare as cmp
+from controller.commands.demo import scenario_dir
+from controller.runtime.safety import RUNNING, STATE_CODE
+from controller.runtime.telemetry import read_telemetry
 from tests.conftest import program
 
 pytestmark = pytest.mark.integration

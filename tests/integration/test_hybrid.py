@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from controller.cli import main
-from controller.demo import run_demo, scenario_path
-from controller.link import bus as busmod
-from controller.runner import run_test
-from controller.telemetry import read_telemetry
-from controller.testdef import load_test
+from controller.commands.demo import run_demo, scenario_path
+from rths_common.link import bus as busmod
+from controller.commands.runner import run_test
+from controller.runtime.telemetry import read_telemetry
+from controller.config.testdef import load_test
 from tests.conftest import program
 
 pytestmark = pytest.mark.integration
@@ -178,7 +178,7 @@ def test_rths_demo_real_time_end_to_end(tmp_path, hub_port):
 def test_benchmark_rig_file_serves_the_seeded_perturbed_plant(tmp_path):
     import can
 
-    from controller.benchmark import perturbed_rig_toml
+    from controller.commands.benchmark import perturbed_rig_toml
 
     path = tmp_path / "rig.toml"
     path.write_text(perturbed_rig_toml(7))
@@ -196,7 +196,7 @@ def test_benchmark_rig_file_serves_the_seeded_perturbed_plant(tmp_path):
 def test_benchmark_nominal_none_is_unstable_and_osi_beats_the_sample_controller():
     """Literature §1.6: the uncompensated 25 ms plant is unstable; the sample PI + lead controller
     reaches J1 4.6 ms and J2 10.1 %. OSI must stay under both (DESIGN §9: "far under ~10 %")."""
-    from controller.benchmark import run_benchmark
+    from controller.commands.benchmark import run_benchmark
 
     result = run_benchmark(compensators=["none", "osi"])
     rows = {r["compensator"]: r for r in result["rows"]}

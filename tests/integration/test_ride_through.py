@@ -1,7 +1,7 @@
 """Riding through controller stalls and late feedback: the demo case in lockstep (issue 11, item 3).
 
 The demo case (``hybrid_vrths_elcentro.toml``: vRTHS partition, El Centro 100 %, OSI K 2 / D 15,
-default rig) with the demo's ride-through limits (``controller.demo``), on the in-process rig, the
+default rig) with the demo's ride-through limits (``controller.commands.demo``), on the in-process rig, the
 record shortened to its first 8 s (the strong motion; + 1 s free vibration). Stalls of S = 5, 10, 20
 and 50 ms are injected at the instant of the highest target velocity between 2 and 5 s (a held valve
 command does the most harm there), under the demo's law (the rig's P loop) and the seed's PID + MCS.
@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.demo import DEMO_RIG_WATCHDOG_S, DEMO_SAFETY, scenario_path
-from controller.link import bus as busmod
-from controller.link.codec import load_database
-from controller.runner import run_test
-from controller.telemetry import FRAMES_BIN, FRAME_DTYPE, read_telemetry
-from controller.testdef import load_test
+from controller.commands.demo import DEMO_RIG_WATCHDOG_S, DEMO_SAFETY, scenario_path
+from rths_common.link import bus as busmod
+from rths_common.link.codec import load_database
+from controller.commands.runner import run_test
+from controller.runtime.telemetry import FRAMES_BIN, FRAME_DTYPE, read_telemetry
+from controller.config.testdef import load_test
 
 pytestmark = pytest.mark.integration
 

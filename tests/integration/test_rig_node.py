@@ -20,9 +20,9 @@ import time
 import numpy as np
 import pytest
 
-from controller.link import hub
-from controller.link.codec import CRC_ERROR, Link
-from controller.link.wire import frame_bits
+from rths_common.link import hub
+from rths_common.link.codec import CRC_ERROR, Link
+from rths_common.link.wire import frame_bits
 from rig_sim.config import default_rig_config
 from tests.conftest import REPO, start, wait_ready
 
@@ -42,9 +42,9 @@ RELAXED_WATCHDOG = ("--watchdog", "0.5")
 # the feedback payloads as JSON. A rig that faults is not argued with: the script keeps streaming.
 COMMANDER = r'''
 import json, math, os, sys, time
-from controller.link import hub
-from controller.link.codec import Link
-from controller.timing import enter_realtime
+from rths_common.link import hub
+from rths_common.link.codec import Link
+from rths_common.realtime import enter_realtime
 
 # at the controller's real-time priority where permitted (as `rths run` is): a normal-priority
 # script was descheduled past the rig's 100 ms watchdog under load, and the watchdog test then saw

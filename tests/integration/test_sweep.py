@@ -8,7 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from controller.sweep import frequency_response
+from controller.commands.sweep import frequency_response
 from tests.conftest import program
 
 pytestmark = pytest.mark.integration

@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from controller.link.bus import vcan0_available
-from controller.link.hub import port_open
+from rths_common.link.bus import vcan0_available
+from rths_common.link.hub import port_open
 from tests.conftest import free_port, program, start, wait_ready
 
 pytestmark = pytest.mark.integration

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.telemetry import read_events, read_frames, read_telemetry
+from controller.runtime.telemetry import read_events, read_frames, read_telemetry
 from tests.conftest import REPO, program
 
 FILES = Path(__file__).resolve().parent / "files"

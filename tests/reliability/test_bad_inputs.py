@@ -19,7 +19,7 @@ import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from controller.errors import RthsError
+from rths_common.errors import RthsError
 from tests.conftest import REPO, program
 from tests.reliability.conftest import HYBRID, TRACKING
 
@@ -115,8 +115,8 @@ def _only_project_errors(fn, *args, **kwargs):
 
 # --------------------------------------------------------------------------------------- test definitions
 def _load_and_build(path: Path, base_dir: Path):
-    from controller.runner import build_source
-    from controller.testdef import load_test
+    from controller.commands.runner import build_source
+    from controller.config.testdef import load_test
 
     cfg = load_test(path)
     # what `rths run` does next, before opening the bus: build the target / the hybrid substructure
@@ -186,7 +186,7 @@ def test_mutated_rig_configs_give_project_errors(tmp_path_factory, request):
 def _load_dbc(path: Path):
     import can
 
-    from controller.link.codec import Link, load_database
+    from rths_common.link.codec import Link, load_database
 
     db = load_database(path)
     # a database that loads must give working links that never raise on receipt
@@ -198,7 +198,7 @@ def _load_dbc(path: Path):
 
 
 def test_damaged_dbc_files_give_project_errors(tmp_path_factory, request):
-    from controller.link.codec import default_dbc_path
+    from rths_common.link.codec import default_dbc_path
 
     text0 = Path(default_dbc_path()).read_text()
     folder = tmp_path_factory.mktemp("dbc")
@@ -242,7 +242,7 @@ _record_lines = st.lists(st.one_of(
 @settings(max_examples=300, deadline=None, database=None)
 def test_record_parsers_give_record_errors(lines, units):
     from controller.substructure.ground_motions import parse_at2, parse_two_column
-    from controller.targets import parse_displacement_text
+    from controller.config.targets import parse_displacement_text
 
     _only_project_errors(parse_two_column, lines, units=units, source="fuzz")
     _only_project_errors(parse_at2, ["PEER", "title", "UNITS OF G", "NPTS= 4, DT= 0.01 SEC"] + lines,
@@ -258,7 +258,7 @@ def test_record_parsers_give_record_errors(lines, units):
 @settings(max_examples=100, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 def test_record_files_of_random_bytes_give_record_errors(raw, tmp_path):
     from controller.substructure.ground_motions import read_at2, read_two_column
-    from controller.targets import read_displacement_file
+    from controller.config.targets import read_displacement_file
 
     path = tmp_path / "record.txt"
     path.write_bytes(raw)
@@ -312,7 +312,7 @@ def test_rig_sim_check_config_bad_file_exits_2(tmp_path):
 
 
 def test_rths_ping_broken_dbc_exits_2(tmp_path, hub_port):
-    from controller.link.codec import default_dbc_path
+    from rths_common.link.codec import default_dbc_path
 
     path = tmp_path / "broken.dbc"
     path.write_text(Path(default_dbc_path()).read_text().replace("BO_ 288 RIG_Feedback", "BO_ 288 RIG_Feedbak"))
@@ -329,9 +329,9 @@ def test_rths_ping_broken_dbc_exits_2(tmp_path, hub_port):
     (TRACKING, {"compensation.params": [1, 2]}),     # a list for a table
 ])
 def test_found_by_fuzzing(base, edit, tmp_path):
-    from controller.errors import ConfigError
-    from controller.testdef import load_test
-    from controller.tomlconfig import set_dotted
+    from rths_common.errors import ConfigError
+    from controller.config.testdef import load_test
+    from rths_common.tomlconfig import set_dotted
 
     doc = tomllib.loads(base.read_text())
     for key, value in edit.items():

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.safety import STATE_CODE
+from controller.runtime.safety import STATE_CODE
 from tests.reliability.conftest import (RELAXED, RIG_RELAXED, assert_folder_intact, assert_valve_null,
                                        environmental_abort, two_process_run)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.link.codec import load_database
+from rths_common.link.codec import load_database
 from tests.reliability.conftest import RELAXED, RIG_RELAXED, TRACKING, environmental_abort, two_process_run
 
 pytestmark = pytest.mark.reliability

@@ -7,8 +7,8 @@ import subprocess
 
 import pytest
 
-from controller.errors import BusError
-from controller.link import bus as busmod
+from rths_common.errors import BusError
+from rths_common.link import bus as busmod
 from tests.conftest import free_port, program
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 import json
 import subprocess
 
-from controller import buscheck
-from controller.link.bus import BusSpec
+from controller.commands import buscheck
+from rths_common.link.bus import BusSpec
 from tests.conftest import program
 
 IP_JSON = {  # shape of `ip -details -statistics -json link show can0` for a PCAN-USB

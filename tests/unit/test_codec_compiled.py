@@ -16,10 +16,10 @@ import pytest
 from cantools.autosar import apply_profile2_crc, check_profile2_crc, compute_profile2_crc
 from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
-from controller.link import codec
-from controller.link.codec import E2E_COUNTER, E2E_CRC, Link, default_dbc_path
-from controller.link.compiled import CompiledMessage, raw_range
-from controller.link.e2e_table import profile2_crc8
+from rths_common.link import codec
+from rths_common.link.codec import E2E_COUNTER, E2E_CRC, Link, default_dbc_path
+from rths_common.link.compiled import CompiledMessage, raw_range
+from rths_common.link.e2e_table import profile2_crc8
 
 SETTINGS = settings(max_examples=300, deadline=None, database=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from controller import compare as cmp
-from controller import scenario_targets as st
-from controller.demo import scenario_dir
-from controller.errors import ConfigError
+from controller.commands import compare as cmp
+from controller.config import scenario_targets as st
+from controller.commands.demo import scenario_dir
+from rths_common.errors import ConfigError
 
 SCENARIOS = sorted(p.name for p in scenario_dir().glob("compare_*.toml"))
 

@@ -22,7 +22,7 @@ from controller.compensation.model_based import ModelBasedFeedforward
 from controller.compensation.polynomial import lagrange_extrapolation_coefficients
 from controller.compensation.toy import (ToyActuator, earthquake_like_target, j2_percent, simulate,
                                          tracking_delay_s)
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 DT_S = 1e-3
 PLANT_DELAY_S = 0.003 + math.exp(-1 / 12) / (1 - math.exp(-1 / 12)) * DT_S  # 14.5 ms

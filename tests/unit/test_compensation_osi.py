@@ -17,7 +17,7 @@ from controller.compensation import create
 from controller.compensation.osi import OnlineSystemIdentification
 from controller.compensation.toy import (ToyActuator, earthquake_like_target, j2_percent, simulate,
                                          tracking_delay_s)
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 DT_S = 1e-3
 PLANT_DELAY_S = 0.003 + math.exp(-1 / 12) / (1 - math.exp(-1 / 12)) * DT_S  # 14.5 ms, see above

@@ -8,7 +8,7 @@ import re
 import cantools
 import pytest
 
-from controller.link.codec import E2E_COUNTER, E2E_CRC, Link, REQUIRED, VALID, default_dbc_path
+from rths_common.link.codec import E2E_COUNTER, E2E_CRC, Link, REQUIRED, VALID, default_dbc_path
 
 UNIT_OF_SUFFIX = {"_m": "m", "_n": "N", "_v": "V", "_pa": "Pa", "_a": "A", "_s": "s", "_m_per_s": "m/s",
                   "_hz": "Hz", "_pct": "%"}
@@ -130,7 +130,7 @@ def test_out_of_range_value_refused_on_encode(db):
 
 def test_readme_protocol_table_matches_dbc(db):
     from tests.conftest import REPO
-    from controller.link.protocol_doc import protocol_table
+    from rths_common.link.protocol_doc import protocol_table
 
     readme = (REPO / "README.md").read_text()
     assert protocol_table(db) in readme, (

@@ -10,8 +10,8 @@ import math
 import pytest
 
 from controller.control.law import ControlConfig, DeltaPConfig, DisplacementLaw, delta_p_gain
-from controller.errors import ConfigError
-from controller.tomlconfig import from_mapping
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import from_mapping
 from rig_sim.components.servo_valve import ServoValve, ServoValveParams
 from rig_sim.config import default_rig_config
 

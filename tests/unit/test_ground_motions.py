@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.errors import RecordError
+from rths_common.errors import RecordError
 from controller.substructure import ground_motions as gm
 
 FILES = Path(__file__).resolve().parents[1] / "files"

@@ -17,10 +17,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controller.errors import BusError
-from controller.link import bus as busmod
-from controller.link import hostbus_frame as frame
-from controller.link.hostbus import HostBus
+from rths_common.errors import BusError
+from rths_common.link import bus as busmod
+from rths_common.link import hostbus_frame as frame
+from rths_common.link.hostbus import HostBus
 
 # The controller's echo wait: up to 0.4 ms inside a 1 ms cycle whose own work is budgeted at 0.15 ms
 # (issue 11, p50). A wait that ends later than 1 - 0.15 ms after the cycle start costs the deadline.
@@ -191,7 +191,7 @@ def test_members_joining_at_the_same_time_are_connected_exactly_once(chan):
 def test_joins_are_serialised_so_that_slow_joins_cannot_connect_twice(chan, monkeypatch):
     """Each join binds, lists the directory and connects; with the listing slowed down, joins that were
     not serialised would all bind first and then connect to each other both ways."""
-    from controller.link import hostbus
+    from rths_common.link import hostbus
 
     real_scandir = os.scandir
 
@@ -513,8 +513,8 @@ def test_a_directory_of_another_user_is_refused(tmp_path):
 
 _UNWRITABLE = """
 import os, sys
-from controller.errors import BusError
-from controller.link import bus as busmod, hostbus, hostbus_channel  # all imported before dropping root
+from rths_common.errors import BusError
+from rths_common.link import bus as busmod, hostbus, hostbus_channel  # all imported before dropping root
 spec = busmod.resolve("hostbus", sys.argv[1])
 spec.describe()
 if os.geteuid() == 0:

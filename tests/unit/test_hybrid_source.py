@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from controller.compensation import create
-from controller.errors import ConfigError, RecordError
-from controller.hybrid_source import (HybridConfig, HybridSource, build_hybrid_source,
+from rths_common.errors import ConfigError, RecordError
+from controller.config.hybrid_source import (HybridConfig, HybridSource, build_hybrid_source,
                                       hybrid_config_from_mapping)
-from controller.testdef import TestConfig as _TestConfig
-from controller.tomlconfig import check_defaults, from_mapping
+from controller.config.testdef import TestConfig as _TestConfig
+from rths_common.tomlconfig import check_defaults, from_mapping
 
 DT_S = 1e-3
 

@@ -1,4 +1,4 @@
-"""The compiled kernels (controller/jit.py) against the numpy code they replace.
+"""The compiled kernels (rths_common/jit.py) against the numpy code they replace.
 
 Both paths compute the same equations; they differ only in the order of the sums inside dot
 products (OpenBLAS sums in SIMD lanes, the kernels in index order), i.e. by float64 rounding. In the
@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from controller import jit
+from rths_common import jit
 from controller.compensation.osi import OnlineSystemIdentification
 from controller.substructure.integrators import ChenRicles
 from controller.substructure.models import LinearModel

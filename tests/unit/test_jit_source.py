@@ -1,4 +1,4 @@
-"""Kernels generated at run time (controller.jit.source_kernel): file-backed, cached, race-safe.
+"""Kernels generated at run time (rths_common.jit.source_kernel): file-backed, cached, race-safe.
 
 numba's on-disk cache needs a source file; the generated text goes to a per-user directory under a
 name made of its hash. What a user relies on: the kernel computes what the text says, the second
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from controller import jit
+from rths_common import jit
 
 SOURCE = "import math\n\n\ndef hyp(a, b):\n    return math.sqrt(a * a + b * b)\n"
 SIG = "float64(float64, float64)"
@@ -49,7 +49,7 @@ def test_kernel_is_compiled_from_a_file_holding_exactly_the_text(cache):
 def test_another_process_loads_machine_code_instead_of_compiling(cache):
     jit.source_kernel(SOURCE, "hyp", SIG)
     code = textwrap.dedent(f"""
-        from controller import jit
+        from rths_common import jit
         fn = jit.source_kernel({SOURCE!r}, "hyp", {SIG!r})
         assert fn(6.0, 8.0) == 10.0
         print(sum(fn.stats.cache_hits.values()), sum(fn.stats.cache_misses.values()))
@@ -61,7 +61,7 @@ def test_another_process_loads_machine_code_instead_of_compiling(cache):
 
 def test_two_processes_at_once_both_succeed_and_leave_one_intact_file(cache):
     code = textwrap.dedent(f"""
-        from controller import jit
+        from rths_common import jit
         assert jit.source_kernel({SOURCE!r}, "hyp", {SIG!r})(5.0, 12.0) == 13.0
     """)
     env = {**os.environ, jit.CACHE_ENV: str(cache)}

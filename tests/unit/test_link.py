@@ -8,9 +8,9 @@ from pathlib import Path
 import can
 import pytest
 
-from controller.errors import DbcError
-from controller.link import codec
-from controller.link.codec import Link, load_database
+from rths_common.errors import DbcError
+from rths_common.link import codec
+from rths_common.link.codec import Link, load_database
 
 RIG_FRAMES = ("RIG_Feedback", "RIG_Status", "RIG_Hydraulics")
 VALUES = {

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from hypothesis import given
 
-from controller import loop as loopmod
-from controller import safety as sf
-from controller.demo import scenario_path
-from controller.link.codec import Link
-from controller.loop import ArrayTarget, ControlLoop
-from controller.runner import _diagnostic_keys
-from controller.telemetry import RunFolder, read_telemetry
-from controller.testdef import load_test
+from controller.runtime import loop as loopmod
+from controller.runtime import safety as sf
+from controller.commands.demo import scenario_path
+from rths_common.link.codec import Link
+from controller.runtime.loop import ArrayTarget, ControlLoop
+from controller.commands.runner import _diagnostic_keys
+from controller.runtime.telemetry import RunFolder, read_telemetry
+from controller.config.testdef import load_test
 from tests.unit.test_codec_compiled import DB, SEQUENCES, _frames, _make
 
 CHANNEL = itertools.count()

@@ -9,10 +9,11 @@ import os
 
 import pytest
 
-from controller import machine as mc
-from controller import machine_verdict as mv
-from controller import timing
-from controller.link import bus as busmod
+from controller.commands import machine as mc
+from controller.commands import machine_verdict as mv
+from controller.runtime import timing
+from rths_common import realtime
+from rths_common.link import bus as busmod
 
 # ------------------------------------------------------------------------------------ parsers
 
@@ -224,15 +225,15 @@ def no_bus(monkeypatch):
 
 
 def _osi_case():
-    from controller.demo import DEMO_CASES, scenario_path
-    from controller.testdef import load_test
+    from controller.commands.demo import DEMO_CASES, scenario_path
+    from controller.config.testdef import load_test
 
     path = scenario_path(DEMO_CASES[-1].scenario)
     return load_test(path), path.parent
 
 
 def test_probe_runs_the_loop_work_and_returns_sane_fields(no_bus):
-    from controller.machine_probe import run_probe
+    from controller.commands.machine_probe import run_probe
 
     cfg, base = _osi_case()
     p = run_probe(cfg, base, duration_s=0.2, realtime=False)
@@ -250,7 +251,7 @@ def test_probe_runs_the_loop_work_and_returns_sane_fields(no_bus):
 
 
 def test_probe_leaves_real_time_as_it_found_it(no_bus):
-    from controller.machine_probe import run_probe
+    from controller.commands.machine_probe import run_probe
 
     cfg, base = _osi_case()
     before = os.sched_getaffinity(0)
@@ -261,8 +262,8 @@ def test_probe_leaves_real_time_as_it_found_it(no_bus):
 
 
 def test_probe_refuses_a_bad_duration():
-    from controller.errors import ConfigError
-    from controller.machine_probe import run_probe
+    from rths_common.errors import ConfigError
+    from controller.commands.machine_probe import run_probe
 
     cfg, base = _osi_case()
     with pytest.raises(ConfigError, match="probe duration"):
@@ -333,17 +334,17 @@ def test_clock_sleeps_at_least_a_tenth_of_the_period_when_there_is_room(monkeypa
 
 
 def test_controller_and_rig_default_to_different_cpus():
-    assert timing.default_cpu("controller", [0, 1]) == 1
-    assert timing.default_cpu("probe", [0, 1]) == 1
-    assert timing.default_cpu("rig", [0, 1]) == 0 and timing.default_cpu("hub", [0, 1]) == 0
-    assert timing.default_cpu("rig", [3]) == timing.default_cpu("controller", [3]) == 3
-    assert timing.default_cpu("rig", []) is None
+    assert realtime.default_cpu("controller", [0, 1]) == 1
+    assert realtime.default_cpu("probe", [0, 1]) == 1
+    assert realtime.default_cpu("rig", [0, 1]) == 0 and realtime.default_cpu("hub", [0, 1]) == 0
+    assert realtime.default_cpu("rig", [3]) == realtime.default_cpu("controller", [3]) == 3
+    assert realtime.default_cpu("rig", []) is None
     with pytest.raises(ValueError):
-        timing.default_cpu("spinner", [0, 1])
+        realtime.default_cpu("spinner", [0, 1])
 
 
 def test_setup_summary_says_what_was_granted_and_refused():
-    s = timing.RealtimeSetup(role="rig", granted=("CPU 0", "mlockall"), refused=("SCHED_FIFO 40",))
+    s = realtime.RealtimeSetup(role="rig", granted=("CPU 0", "mlockall"), refused=("SCHED_FIFO 40",))
     assert s.summary() == "real time (rig): granted CPU 0, mlockall; refused SCHED_FIFO 40"
-    assert timing.not_requested("rig", "--no-rt").as_dict()["summary"] == \
+    assert realtime.not_requested("rig", "--no-rt").as_dict()["summary"] == \
         "real time (rig): not requested (--no-rt); normal priority"

@@ -13,8 +13,8 @@ import time
 import pytest
 
 from controller import cli as rths_cli
-from controller import machine as mc
-from controller import machine_verdict as mv
+from controller.commands import machine as mc
+from controller.commands import machine_verdict as mv
 from tests.conftest import REPO, program
 
 
@@ -63,7 +63,7 @@ def test_check_machine_only_prints_facts_probe_and_verdict(capsys, keep_signal_h
 
 
 def test_check_text_output_has_the_verdict_line(capsys, monkeypatch):
-    from controller import machine_probe
+    from controller.commands import machine_probe
 
     monkeypatch.setattr(mc, "calibrate", lambda repeat=1: {
         "python_loop_s": 1.78, "numpy_s": 0.5, "slower_than_reference": 1.78 / 1.54, "python": "3", "numpy": "2",
@@ -79,7 +79,7 @@ def test_check_text_output_has_the_verdict_line(capsys, monkeypatch):
 
 
 def test_check_fails_on_cannot_hold(capsys, monkeypatch):
-    from controller import machine_probe
+    from controller.commands import machine_probe
 
     monkeypatch.setattr(machine_probe, "machine_check", _cannot_check)
     assert rths_cli.main(["check", "--no-bus"]) == 1
@@ -87,7 +87,7 @@ def test_check_fails_on_cannot_hold(capsys, monkeypatch):
 
 
 def _cannot_check(*_a, **_k):
-    from controller.machine_probe import MachineCheck
+    from controller.commands.machine_probe import MachineCheck
 
     p = mv.ProbeResult(rate_hz=1000.0, duration_s=2.0, cycles=2000, lateness_us={"p50": 1, "p99": 9, "max": 9},
                        compute_us={"p50": 900.0, "p99": 1200.0, "max": 1500.0}, late_cycles=0,
@@ -98,7 +98,7 @@ def _cannot_check(*_a, **_k):
 
 
 def test_demo_stops_before_the_rig_on_cannot_hold(tmp_path, monkeypatch, capsys, keep_signal_handlers):
-    from controller import demo, machine_probe
+    from controller.commands import demo, machine_probe
 
     monkeypatch.setattr(machine_probe, "machine_check", _cannot_check)
 
@@ -114,7 +114,7 @@ def test_demo_stops_before_the_rig_on_cannot_hold(tmp_path, monkeypatch, capsys,
 
 
 def test_demo_force_goes_on_to_start_the_rig(tmp_path, monkeypatch):
-    from controller import demo, machine_probe
+    from controller.commands import demo, machine_probe
 
     monkeypatch.setattr(machine_probe, "machine_check", _cannot_check)
     started = []
@@ -140,7 +140,7 @@ def test_demo_force_goes_on_to_start_the_rig(tmp_path, monkeypatch):
 
 
 def test_demo_without_rt_starts_the_rig_without_rt(tmp_path, monkeypatch):
-    from controller import demo, machine_probe
+    from controller.commands import demo, machine_probe
 
     monkeypatch.setattr(machine_probe, "machine_check",
                         lambda *a, **k: machine_probe.MachineCheck(facts=mc.read_facts()))
@@ -160,7 +160,7 @@ def test_demo_without_rt_starts_the_rig_without_rt(tmp_path, monkeypatch):
 
 
 def _hub_spec():
-    from controller.link import bus as busmod
+    from rths_common.link import bus as busmod
 
     return busmod.resolve("hub", hub_port=1)
 
@@ -189,7 +189,7 @@ def test_rig_sim_run_asks_for_real_time_by_default(tmp_path, capsys, keep_signal
 
 
 def test_report_shows_the_machine_and_real_time_rows():
-    from controller.report import _machine_rows
+    from controller.reports.report import _machine_rows
 
     rows = dict(_machine_rows({
         "machine": {"verdict": {"headline": "MARGINAL", "reasons": ["compute p50 271 us > 150 us"]},
@@ -246,9 +246,9 @@ def test_machine_speed_tool_prints_the_calibration_line():
 def test_run_json_records_the_machine_and_the_real_time_setup(tmp_path, clock):
     import dataclasses
 
-    from controller.link import bus as busmod
-    from controller.runner import run_test
-    from controller.testdef import load_test
+    from rths_common.link import bus as busmod
+    from controller.commands.runner import run_test
+    from controller.config.testdef import load_test
 
     cfg = load_test(REPO / "tests" / "files" / "sine_1hz_10mm.toml",
                     {"test.clock": clock, "target.duration_s": 0.3, "safety.ramp_in_s": 0.05,
@@ -264,7 +264,7 @@ def test_run_json_records_the_machine_and_the_real_time_setup(tmp_path, clock):
         facts = info["machine"]["facts"]  # a real-time run records the facts without a probe
         assert facts["kernel"] == os.uname().release and "preemption" in facts
         assert info["machine"]["probe"] is None
-        from controller.report import build_comparison_report, build_report
+        from controller.reports.report import build_comparison_report, build_report
 
         assert "RT throttling" in build_report(run_dir).read_text()  # the report's setup section
         html = build_comparison_report([run_dir], ["a"], tmp_path / "cmp.html").read_text()

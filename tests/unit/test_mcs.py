@@ -16,8 +16,8 @@ from scipy.linalg import expm
 
 from controller.control.law import DIAGNOSTIC_KEYS, ControlConfig, DisplacementLaw, McsConfig, PidConfig
 from controller.control.mcs import MCS
-from controller.errors import ConfigError
-from controller.tomlconfig import check_defaults, from_mapping
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import check_defaults, from_mapping
 
 DT = 1e-3
 G_X = 100.0
@@ -305,7 +305,7 @@ def test_rules_that_need_the_period_are_checked_at_construction_with_the_key():
 def test_config_round_trips_through_toml():
     import tomllib
 
-    from controller.tomlconfig import dumps
+    from rths_common.tomlconfig import dumps
     cfg = ControlConfig(law="pid", pid=PidConfig(ki_per_s=3.0, tracking_time_s=0.05),
                         mcs=dataclasses.replace(McsConfig(), beta_per_v2=2.0, model_order=2))
     assert from_mapping(ControlConfig, tomllib.loads(dumps(cfg))) == cfg

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from controller import metrics
+from controller.reports import metrics
 
 FS = 1000.0
 DT = 1 / FS

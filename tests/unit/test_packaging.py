@@ -13,7 +13,7 @@ from tests.conftest import REPO
 
 PURE_CORES = [
     "controller/control", "controller/compensation", "controller/substructure", "rig_sim/components",
-    "controller/metrics.py", "controller/safety.py", "rig_sim/plant.py",
+    "controller/reports/metrics.py", "controller/runtime/safety.py", "rig_sim/plant.py",
 ]
 # modules inside core folders that are allowed I/O (file readers, plots)
 IO_ALLOWED = {"controller/substructure/ground_motions.py", "controller/substructure/plots.py"}
@@ -49,15 +49,34 @@ def test_numerical_cores_do_no_io(entry):
         assert "sys.exit" not in text, f"{rel} exits"
 
 
-def test_controller_never_imports_rig_sim():
-    for f in sorted((REPO / "controller").rglob("*.py")):
-        assert "rig_sim" not in _imports(f), f"{f.relative_to(REPO)} imports rig_sim"
+# Imports point one way (STYLE: a bench device's simulator must not need the controller, and the
+# controller must run against real rigs): both programs stand on rths_common, which stands on neither.
+FORBIDDEN_IMPORTS = {
+    "controller": {"rig_sim"},
+    "rig_sim": {"controller"},
+    "rths_common": {"controller", "rig_sim"},
+}
+
+
+@pytest.mark.parametrize("package", sorted(FORBIDDEN_IMPORTS))
+def test_imports_point_one_way(package):
+    files = sorted((REPO / package).rglob("*.py"))
+    assert len(files) > 3, f"no package at {package}/"
+    for f in files:
+        bad = _imports(f) & FORBIDDEN_IMPORTS[package]
+        assert not bad, f"{f.relative_to(REPO)} imports {sorted(bad)}"
+
+
+def test_controller_keeps_its_modules_in_rooms():
+    # the folder tree shows the architecture: runtime/, config/, commands/, reports/ and the cores
+    top = sorted(p.name for p in (REPO / "controller").glob("*.py"))
+    assert len(top) <= 6, f"{len(top)} modules directly in controller/: {top}"
 
 
 def test_every_package_is_installed():
     cfg = tomllib.loads((REPO / "pyproject.toml").read_text())
     listed = set(cfg["tool"]["setuptools"]["packages"])
-    for top in ("controller", "rig_sim"):
+    for top in ("rths_common", "controller", "rig_sim"):
         for init in (REPO / top).rglob("__init__.py"):
             pkg = ".".join(init.parent.relative_to(REPO).parts)
             assert pkg in listed, f"package {pkg} is not listed in pyproject.toml [tool.setuptools] packages"

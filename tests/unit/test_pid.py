@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.control.pid import PID
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 
 G_X = 100.0      # transducer gain [V/m] of the default rig
 K_V = 0.09       # valve-to-velocity gain [m/s per V]: K_vel = K_p G_X K_V = 9.0 K_p 1/s (literature §5.2)

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.report import build_comparison_report, build_report, load_run
-from controller.telemetry import RunFolder
+from controller.reports.report import build_comparison_report, build_report, load_run
+from controller.runtime.telemetry import RunFolder
 
 DT_S = 1e-3
 FREQ_HZ = 2.0
@@ -230,7 +230,7 @@ def test_comparison_needs_one_label_per_run(runs, tmp_path):
 
 def test_thinning_keeps_the_peak():
     # a 1-sample spike in a 10^6-sample record must survive the min/max thinning of long runs
-    from controller.plots import MAX_POINTS, _thin
+    from controller.reports.plots import MAX_POINTS, _thin
 
     t = np.arange(1_000_000) * DT_S
     y = np.zeros_like(t)
@@ -243,7 +243,7 @@ def test_thinning_keeps_the_peak():
 
 
 def test_setup_line_names_the_loop_options_and_the_given_compensator_parameters(tmp_path):
-    from controller.report import _setup_line, load_run
+    from controller.reports.report import _setup_line, load_run
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()

@@ -8,10 +8,10 @@ import pytest
 
 from controller.control.law import ControlConfig, DisplacementLaw
 from controller.control.mcs import MCS
-from controller.errors import ConfigError
-from controller.ridethrough import describe_stall, stall_metrics
-from controller.telemetry import telemetry_dtype
-from controller.testdef import load_test
+from rths_common.errors import ConfigError
+from controller.reports.ridethrough import describe_stall, stall_metrics
+from controller.runtime.telemetry import telemetry_dtype
+from controller.config.testdef import load_test
 
 DT = 1e-3
 
@@ -117,7 +117,7 @@ def test_faults_come_from_the_file_and_the_command_line_and_are_validated(tmp_pa
 def test_many_stalls_list_the_injected_and_the_worst_and_keep_the_totals():
     """A loaded machine stalls hundreds of times a run; metrics.json must stay small (it also goes to
     a pipe with `rths run --json`) but keep every injected stall and the worst ones."""
-    from controller import ridethrough as rt
+    from controller.reports import ridethrough as rt
 
     n = 4000
     dt = 1e-3

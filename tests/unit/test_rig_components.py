@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 from rig_sim.components.cylinder import Cylinder, CylinderParams
 from rig_sim.components.servo_valve import ServoValve, ServoValveParams
 from rig_sim.components.specimen import (BoucWenSpecimen, LinearSpecimen, SpecimenParams,

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from controller import tomlconfig
-from controller.errors import ConfigError
+from rths_common import tomlconfig
+from rths_common.errors import ConfigError
 from rig_sim.config import (BenchmarkParams, ProfileParams, RigConfig, SafetyParams, SimParams,
                             benchmark_rig_config, default_rig_config, load_rig_config,
                             max_internal_step_s, shipped_rig_paths)

@@ -15,7 +15,7 @@ import struct
 
 import pytest
 
-from controller import jit, tomlconfig
+from rths_common import jit, tomlconfig
 from rig_sim.config import RigConfig, default_rig_config
 from rig_sim.plant import HydraulicPlant
 
@@ -193,9 +193,9 @@ def test_fused_orifice_flows_equal_servo_valve_flows_to_the_sign_of_zero(variant
 
 
 def test_plant_takes_the_compiled_loop_by_default_and_python_with_rtths_jit_0(monkeypatch):
-    """``compiled=None`` follows controller.jit: numba when it is on, Python with ``RTHS_JIT=0``;
+    """``compiled=None`` follows rths_common.jit: numba when it is on, Python with ``RTHS_JIT=0``;
     asking for the compiled loop where it is off is an error that names the switch."""
-    from controller.errors import ConfigError
+    from rths_common.errors import ConfigError
 
     cfg = _config("default")
     assert HydraulicPlant(cfg)._fused.compiled is jit.available()

@@ -18,10 +18,10 @@ from collections import deque
 import can
 import pytest
 
-from controller.errors import ConfigError
-from controller.link import codec
-from controller.link.codec import Link
-from controller.link.wire import frame_bits
+from rths_common.errors import ConfigError
+from rths_common.link import codec
+from rths_common.link.codec import Link
+from rths_common.link.wire import frame_bits
 from rig_sim import node as rn
 from rig_sim.config import default_rig_config
 from rig_sim.faults import FaultPlan, parse_fault

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller import tomlconfig
+from rths_common import tomlconfig
 from rig_sim.config import RigConfig, default_rig_config
 from rig_sim.offline import (closed_loop_frf, frf_rows, plot_frf, plot_step, run_p_loop, step_summary,
                              valve_step, xcorr_delay_s)

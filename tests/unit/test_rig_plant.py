@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from controller import tomlconfig
-from controller.errors import ConfigError
+from rths_common import tomlconfig
+from rths_common.errors import ConfigError
 from rig_sim.config import RigConfig, benchmark_rig_config, default_rig_config
 from rig_sim.offline import closed_loop_frf, plant_frf, run_p_loop, valve_step, xcorr_delay_s
 from rig_sim.plant import (BenchmarkPlant, HydraulicPlant, PlantSample, benchmark_frequency_response,

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 from controller.substructure import ground_motions as gm
 from controller.substructure.hybrid import HybridSubstructure, substeps_for
 from controller.substructure.models import (Specimen, partition,
@@ -224,7 +224,7 @@ def test_case_b_without_delay_decays():
 
 def test_from_config_and_aligned_reference():
     from controller.substructure.models import StructureConfig
-    from controller.tomlconfig import from_mapping
+    from rths_common.tomlconfig import from_mapping
 
     cfg = from_mapping(StructureConfig, {"preset": "vrths_case1", "integrator": "cr",
                                          "integration_step_s": 0.002}, source="t.toml")

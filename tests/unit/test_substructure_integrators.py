@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 from controller.substructure.integrators import (CentralDifference, ChenRicles, make_integrator,
                                                  max_frequency_rad_s)
 from controller.substructure.models import LinearModel, vrths_benchmark_case

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from controller.errors import ConfigError
+from rths_common.errors import ConfigError
 from controller.substructure import models
 from controller.substructure.models import (LinearModel, Specimen, StructureConfig, build_model,
                                             modal_damping, natural_frequencies_hz, partition,
                                             rayleigh_damping, sdof_instability_case_b,
                                             shear_stiffness, vrths_benchmark_case)
-from controller.tomlconfig import check_defaults, from_mapping
+from rths_common.tomlconfig import check_defaults, from_mapping
 
 
 def modal_ratios(m, c, k):
@@ -120,7 +120,7 @@ def test_substructure_cores_are_pure():
     root = Path(models.__file__).resolve().parent
     banned = {"can", "cantools", "time", "logging", "os", "io", "sys", "pathlib", "socket",
               "builtins", "matplotlib"}
-    for name in ("models.py", "integrators.py", "reference.py", "hybrid.py", "../metrics.py"):
+    for name in ("models.py", "integrators.py", "reference.py", "hybrid.py", "../reports/metrics.py"):
         tree = ast.parse((root / name).read_text())
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):

@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from controller.errors import ConfigError, RecordError
-from controller.targets import (TARGET_KINDS, ChirpTarget, FileTarget, MultiSineTarget, RampTarget,
+from rths_common.errors import ConfigError, RecordError
+from controller.config.targets import (TARGET_KINDS, ChirpTarget, FileTarget, MultiSineTarget, RampTarget,
                                 SineTarget, apply_taper, chirp_frequency_hz, chirp_phase_rad,
                                 file_samples, generate, parse_displacement_text, read_displacement_file,
                                 target_from_mapping)
-from controller.tomlconfig import check_defaults
+from rths_common.tomlconfig import check_defaults
 
 DT = 1e-3
 
@@ -176,7 +176,7 @@ def test_read_file_relative_to_base_dir_and_missing_file(tmp_path):
 def test_target_configs_round_trip_through_toml(cfg):
     import tomllib
 
-    from controller.tomlconfig import dumps, to_mapping
+    from rths_common.tomlconfig import dumps, to_mapping
     kind = next(k for k, c in TARGET_KINDS.items() if isinstance(cfg, c))
     table = tomllib.loads(dumps({"kind": kind, **to_mapping(cfg)}))
     assert target_from_mapping(table) == cfg

@@ -6,7 +6,7 @@ import random
 
 import numpy as np
 
-from controller.telemetry import BASE_COLUMNS, FRAME_DTYPE, ChunkWriter, RunFolder, read_frames, telemetry_dtype
+from controller.runtime.telemetry import BASE_COLUMNS, FRAME_DTYPE, ChunkWriter, RunFolder, read_frames, telemetry_dtype
 
 
 def _numpy_bytes(dtype: np.dtype, rows: list[tuple]) -> bytes:
