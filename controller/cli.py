@@ -748,7 +748,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "its delay and model. Prints a markdown table (J1, J2, J3, loop area, compute "
                     "time per step); keeps every run folder, compare.json, compare.md and overlay plots "
                     "in --out. Exit status 1 if a run aborted.")
-    p.add_argument("scenario", metavar="SCENARIO.toml", help="compare scenario (controller/config/scenarios/compare_*.toml)")
+    p.add_argument("scenario", metavar="SCENARIO.toml",
+                   help="compare scenario (controller/config/scenarios/compare_*.toml)")
     cliutil.add_bus_arguments(p)
     cliutil.add_common_arguments(p)
     p.add_argument("--compensators", metavar="A,B:K=V",

@@ -11,7 +11,8 @@ changed):
 * :func:`calibrate` — a fixed pure-Python and a fixed numpy micro-benchmark, so that a figure measured
   here can be compared with one from another machine (issue 11, item 8).
 
-The verdict on a probe is :mod:`controller.commands.machine_verdict`; the probe :mod:`controller.commands.machine_probe`.
+The verdict on a probe is :mod:`controller.commands.machine_verdict`; the probe
+:mod:`controller.commands.machine_probe`.
 
 Every parser takes the text it parses, so the unit tests feed it samples.
 """
