@@ -1,6 +1,7 @@
 """Shared fixtures: the protocol database, free ports, and helpers to run the two programs."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -89,6 +90,30 @@ def wait_ready(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
     raise AssertionError("no 'ready' line in time")
 
 
+# Aborts that only a stalled process or relay causes (the machine), never a tracking error: that is how a
+# loop that lost control ends, which a retry would hide.
+MACHINE_ABORTS = ("feedback_timeout", "overrun_streak")
+
+
+class EndedBeforeRunning(AssertionError):
+    """The controller exited before it recorded RUNNING; ``reason`` is its abort reason if its run
+    folder says one (``metrics.json``), else None."""
+
+    def __init__(self, message: str, reason: str | None):
+        super().__init__(message)
+        self.reason = reason
+
+
+def run_abort_reason(out_dir: Path) -> str | None:
+    """The abort reason in the metrics.json of the run folder under ``out_dir`` (None if none)."""
+    for path in Path(out_dir).glob("*/metrics.json"):
+        try:
+            return json.loads(path.read_text()).get("abort_reason")
+        except (OSError, ValueError):
+            return None
+    return None
+
+
 def wait_running(proc: subprocess.Popen, out_dir: Path, *, then_s: float = 0.0, timeout_s: float = 90.0) -> None:
     """Wait until a controller writing its run folder under ``out_dir`` records the RUNNING state, then
     ``then_s`` more. A fixed sleep is not enough on a slow, shared machine: the start-up (imports, the
@@ -99,7 +124,8 @@ def wait_running(proc: subprocess.Popen, out_dir: Path, *, then_s: float = 0.0, 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise AssertionError(f"controller exited ({proc.returncode}) before RUNNING: {proc.stderr.read()[-2000:]}")
+            raise EndedBeforeRunning(f"controller exited ({proc.returncode}) before RUNNING: "
+                                     f"{proc.stderr.read()[-2000:]}", run_abort_reason(out_dir))
         for events in Path(out_dir).glob("*/events.jsonl"):
             if any(e.get("kind") == "state" and e.get("state") == "RUNNING" for e in read_events(events.parent)):
                 time.sleep(then_s)

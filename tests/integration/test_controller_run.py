@@ -14,7 +14,7 @@ import pytest
 from controller.runtime.safety import STATE_CODE
 from controller.runtime.telemetry import read_events, read_telemetry
 from controller.config.testdef import SafetySection
-from tests.conftest import REPO, program, start, wait_ready, wait_running
+from tests.conftest import MACHINE_ABORTS, REPO, EndedBeforeRunning, program, run_abort_reason, start, wait_ready, wait_running
 
 pytestmark = pytest.mark.integration
 
@@ -77,13 +77,40 @@ def test_pid_shows_rig_lag_and_mcs_lowers_error(hub_port, tmp_path):
         assert (d / "metrics.json").exists()
 
 
+def _running(tmp_path: Path, ctl_args: tuple[str, ...], then_s: float, rig_args: tuple[str, ...] = (),
+             machine: tuple[str, ...] = MACHINE_ABORTS, attempts: int = 2):
+    """Rig, then a controller on SINE, until it has been RUNNING for ``then_s``: (rig, ctl, out_dir).
+    A controller that the machine stopped before that (a stall detector: ``machine``) is started
+    again, once, in a folder of its own; any other early end fails the test. ``{out}`` in
+    ``rig_args`` is the attempt's folder."""
+    for attempt in range(attempts):
+        out = tmp_path / f"attempt{attempt}"
+        rig = _rig(*(a.replace("{out}", str(out)) for a in rig_args))
+        ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(out), "--json", "--no-report",
+                    *ctl_args)
+        try:
+            wait_running(ctl, out, then_s=then_s)
+            if ctl.poll() is not None:
+                raise EndedBeforeRunning(f"controller ended ({ctl.returncode}) within {then_s} s of RUNNING",
+                                         run_abort_reason(out))
+            return rig, ctl, out
+        except EndedBeforeRunning as err:
+            _stop(rig)
+            if attempt + 1 == attempts or err.reason not in machine:
+                raise
+            print(f"attempt {attempt}: stopped by the machine before the test's action ({err.reason}), again")
+    raise AssertionError("unreachable")
+
+
 def test_rig_killed_mid_run_aborts_within_5_cycles(hub_port, tmp_path):
-    rig = _rig()
     default = str(SafetySection().feedback_timeout_cycles)
-    ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--json", "--no-report",
-                "--set", f"safety.feedback_timeout_cycles={default}")
+    # the default detector is the one under test; a stall that trips it before the rig is killed
+    # (seen under load: 4 cycles without feedback in RAMP_IN) starts the run again
+    # (a third attempt: under load the machine stalled both processes every 100 ms; a short exposure
+    # to it, 0.5 s into RUNNING, is enough for the kill)
+    rig, ctl, _ = _running(tmp_path, ("--set", f"safety.feedback_timeout_cycles={default}"), then_s=0.5,
+                           attempts=3)
     try:
-        wait_running(ctl, tmp_path, then_s=2.0)  # well inside RUNNING (0.5 s ramp-in, 8 s sine)
         rig.kill()
         rig.wait()
         out, err = ctl.communicate(timeout=60)
@@ -115,11 +142,12 @@ def test_displacement_limit_aborts_with_that_reason(hub_port, tmp_path):
 
 def test_controller_stalled_trips_rig_watchdog_and_aborts_after_sigcont(hub_port, tmp_path):
     # the watchdog under test: the rig's default 20 ms (the last --watchdog wins over _rig's 0.2 s)
-    rig = _rig("--report", str(tmp_path / "rig.json"), "--watchdog", "0.02")
-    ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--json", "--no-report",
-                *RELAXED)
+    # Before the SIGSTOP a rig fault can only be that 20 ms watchdog tripping on a machine stall: then
+    # the run starts again.
+    rig, ctl, out_dir = _running(tmp_path, RELAXED, then_s=1.5,
+                                 rig_args=("--report", "{out}/rig.json", "--watchdog", "0.02"),
+                                 machine=MACHINE_ABORTS + ("rig_fault",))
     try:
-        wait_running(ctl, tmp_path, then_s=1.5)
         ctl.send_signal(signal.SIGSTOP)
         time.sleep(0.3)  # >> the rig's 20 ms watchdog
         ctl.send_signal(signal.SIGCONT)
@@ -132,7 +160,7 @@ def test_controller_stalled_trips_rig_watchdog_and_aborts_after_sigcont(hub_port
     assert metrics["final_state"] == "ABORT"
     assert metrics["abort_reason"] in ("rig_fault", "feedback_timeout", "overrun_streak"), metrics
     assert metrics["rig_first_fault"] == "WATCHDOG" or metrics["abort_reason"] == "rig_fault", metrics
-    rig_report = json.loads((tmp_path / "rig.json").read_text())
+    rig_report = json.loads((out_dir / "rig.json").read_text())
     assert rig_report["first_fault"] == "WATCHDOG"
     _assert_folder_readable(Path(metrics["run_dir"]))
 
@@ -157,35 +185,36 @@ def test_corrupted_feedback_counted_or_aborts(hub_port, tmp_path, rate, expect_d
 
 
 def test_sigkill_leaves_telemetry_up_to_one_second_before(hub_port, tmp_path):
-    rig = _rig()
-    ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--no-report",
-                "--json", *RELAXED)
+    rig, ctl, out = _running(tmp_path, RELAXED, then_s=2.5)
     try:
-        wait_running(ctl, tmp_path, then_s=2.5)
         t_kill = time.time()
         ctl.kill()
         ctl.wait()
     finally:
         _stop(rig)
-    run_dir = next(p for p in tmp_path.iterdir() if p.is_dir())
+    run_dir = next(p for p in out.iterdir() if p.is_dir())
     tel = read_telemetry(run_dir)
     events = read_events(run_dir)
-    running = next(e for e in events if e["kind"] == "state" and e.get("state") == "RUNNING")
-    cycles_at_kill = running["cycle"] + (t_kill - running["wall_time"]) * 1000.0
-    assert len(tel) >= cycles_at_kill - 1000 - 50, (len(tel), cycles_at_kill)
+    # At most one chunk (1000 rows) is lost. The rows the loop had run at the kill are at most those of
+    # the last event written before it plus one per ms since (deadlines are absolute: a deadline the
+    # machine made the loop skip is no row, and the loop writes a "stall" event for it, so under load
+    # the bound stays tight; from the RUNNING event alone a loaded run seemed to have lost 1,356 rows).
+    # The margin: the kill signal's own delay.
+    last = max((e for e in events if e["wall_time"] <= t_kill), key=lambda e: e["wall_time"])
+    rows_at_kill_max = last["cycle"] + (t_kill - last["wall_time"]) * 1000.0
+    assert any(e["kind"] == "state" and e.get("state") == "RUNNING" for e in events)
+    assert len(tel) >= rows_at_kill_max - 1000 - 50, (len(tel), rows_at_kill_max, last)
     assert not (run_dir / "metrics.json").exists()
 
 
 def test_report_rebuilds_a_killed_run(hub_port, tmp_path):
-    rig = _rig()
-    ctl = start("rths", "run", str(SINE), "--interface", "hub", "--out", str(tmp_path), "--no-report", *RELAXED)
+    rig, ctl, out_dir = _running(tmp_path, RELAXED, then_s=1.5)
     try:
-        wait_running(ctl, tmp_path, then_s=1.5)
         ctl.kill()
         ctl.wait()
     finally:
         _stop(rig)
-    run_dir = next(p for p in tmp_path.iterdir() if p.is_dir())
+    run_dir = next(p for p in out_dir.iterdir() if p.is_dir())
     out = subprocess.run(program("rths") + ["report", str(run_dir)], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr

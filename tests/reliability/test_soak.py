@@ -71,7 +71,8 @@ def test_soak_memory_stays_flat(hub_port, tmp_path, long_form):
 
     # about memory, not the stall detectors: a 10-minute run on this shared machine meets 50-100 ms
     # scheduler stalls (one long soak aborted after 121 s on a 50-cycle stall)
-    soak_relaxed = ("--set", "safety.feedback_timeout_cycles=1000", "--set", "safety.feedback_timeout_s=2.0")
+    soak_relaxed = ("--set", "safety.feedback_timeout_cycles=1000", "--set", "safety.feedback_timeout_s=2.0",
+                    "--set", "safety.max_tracking_error_m=0.05")  # conftest.RELAXED says why
     run = two_process_run(tmp_path, test=HYBRID, ctl_args=(*soak_relaxed, *sets), rig_args=("--watchdog", "1.0"),
                           during=_sampler(samples), timeout_s=planned_s + 120,
                           retry_if=None if long_form else spoiled)
