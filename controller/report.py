@@ -213,7 +213,7 @@ def _computed_metrics(run: RunData) -> dict:
     if run.frames is not None:
         rx = run.frames["rx"].astype(bool)
         out["frames"] = {"sent": int((~rx).sum()), "received": int(rx.sum())}
-    out["faults"] = [e for e in run.events if "fault" in str(e.get("kind", "")).lower()]
+    out["faults"] = _tel.fault_events(run.events)
     state = run.column("state")
     if state is not None and state.size:
         out["final_state"] = _state_name(state[-1])

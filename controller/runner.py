@@ -16,7 +16,7 @@ from controller.link import bus as busmod
 from controller.link.codec import Link, load_database
 from controller.loop import ArrayTarget, ControlLoop, LoopResult, TargetSource
 from controller.safety import STATE_CODE, RUNNING
-from controller.telemetry import RunFolder, export_can_log, read_telemetry
+from controller.telemetry import RunFolder, export_can_log, fault_events, read_telemetry
 from controller.testdef import TestConfig, check_parts
 from controller.timing import enter_realtime, leave_realtime, not_requested
 
@@ -95,8 +95,7 @@ def compute_metrics(cfg: TestConfig, tel: np.ndarray, result: LoopResult | None,
         out["abort_detail"] = result.abort_detail
         out["rig_first_fault"] = result.rig_first_fault
         out["indications"] = result.indications
-        out["faults"] = [e for e in result.events if e["kind"] in ("state", "rig_state")
-                         and (e.get("state") == "ABORT" or e.get("rig_state") == "FAULT")]
+        out["faults"] = fault_events(result.events)
     if source is not None and hasattr(source, "metrics"):
         out["rths"] = source.metrics(running)
     if result is not None and (result.stalls or result.injection):

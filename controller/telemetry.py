@@ -208,6 +208,16 @@ def read_events(run_dir: Path) -> list[dict[str, Any]]:
     return out
 
 
+def fault_events(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The events that are faults: the controller entering ABORT and the rig reporting FAULT.
+
+    The loop writes state changes as kind ``state`` and rig state changes as kind ``rig_state``; a
+    fault is one of those with state ABORT or rig_state FAULT (metrics.json and the report of a
+    killed run both select them here)."""
+    return [e for e in events if e.get("kind") in ("state", "rig_state")
+            and (e.get("state") == "ABORT" or e.get("rig_state") == "FAULT")]
+
+
 def export_can_log(run_dir: Path, fmt: str = "blf", start_wall_time: float | None = None) -> Path | None:
     """Write frames.bin through python-can's Logger as can.blf or can.asc."""
     import can

@@ -56,8 +56,9 @@ def make_run(path: Path, *, delay_cycles: int = 12, finish: bool = True, hybrid:
     state = _states(N_CYCLES, abort_at)
     du = AMP_M * (np.sin(w * (t + delay_cycles * DT_S)) - np.sin(w * t))
     lateness = np.abs(rng.standard_t(3, N_CYCLES)) * 5.0
-    rf.event("state", to="RAMP_IN", cycle=0)
-    rf.event("state", to="RUNNING", cycle=RAMP_CYCLES)
+    # events as the loop writes them (ControlLoop._event: kind "state" with state/previous)
+    rf.event("state", state="RAMP_IN", previous="ARMED", cycle=0)
+    rf.event("state", state="RUNNING", previous="RAMP_IN", cycle=RAMP_CYCLES)
     rf.event("indication", reason="tracking_warn", detail="|e| > 2 mm", cycle=400)
     for i in range(N_CYCLES):
         r = rf.telemetry.row()
@@ -76,8 +77,9 @@ def make_run(path: Path, *, delay_cycles: int = 12, finish: bool = True, hybrid:
         rf.frame(t[i], _Msg(0x100, bytearray(8)), rx=False)
         rf.frame(t[i] + 3e-4, _Msg(0x180, bytearray(8)), rx=True)
     if abort_at is not None:
-        rf.event("fault", reason="tracking_error", detail="expected |e| <= 10 mm", cycle=abort_at)
-        rf.event("state", to="ABORT", reason="tracking_error", cycle=abort_at)
+        rf.event("state", state="ABORT", previous="RUNNING", reason="tracking_error",
+                 detail="expected |e| <= 10 mm", cycle=abort_at)
+        rf.event("rig_state", rig_state="FAULT", first_fault="WATCHDOG", cycle=abort_at + 30)
     if hybrid:
         _write_substructure(path, rng)
     if finish:
@@ -198,6 +200,19 @@ def test_aborted_hybrid_run_without_npz(tmp_path):
     assert ">ABORT<" in html
     assert re.search(r"abort reason: <b>tracking_error</b>", html)
     assert 'class="bad"' in html  # fault row highlighted
+
+
+def test_killed_aborted_run_lists_its_faults(tmp_path):
+    # killed after an abort (no metrics.json): the faults come from the events the loop wrote
+    run = make_run(tmp_path / "killed_abort", abort_at=1500, finish=False)
+    data = load_run(run)
+    faults = data.metrics["faults"]
+    assert [(f["kind"], f.get("state"), f.get("rig_state")) for f in faults] == [
+        ("state", "ABORT", None), ("rig_state", None, "FAULT")]
+    assert data.metrics["abort_reason"] == "tracking_error"
+    html = build_report(run).read_text()
+    assert "No faults." not in html
+    assert "WATCHDOG" in html
 
 
 def test_empty_folder_still_reports(tmp_path):
