@@ -257,7 +257,8 @@ class OnlineSystemIdentification(Compensator):
         self._gated = 0.0
 
     def _restart_identification(self) -> None:
-        """θ = 0 and P = p0·I (the seed's initial state)."""
+        """θ = 0 and P(0): p0 on the velocity group, p0·p0_ar_ratio on the −Δu and e groups."""
+        self._restarts = getattr(self, "_restarts", 0) + 1  # θ and P changed without an update
         self._theta_prev[:] = 0.0
         self._theta[:] = 0.0
         self._theta_blend[:] = 0.0
@@ -452,10 +453,12 @@ class OnlineSystemIdentification(Compensator):
         return num / den
 
     def diagnostics(self) -> dict[str, float]:
-        # θ and P change only at parameter updates (every k_lag sub-steps): derive their figures then,
-        # not every cycle (this is called once per cycle for telemetry).
-        if getattr(self, "_diag_at", None) != (self._updates, self._fallbacks):
-            self._diag_at = (self._updates, self._fallbacks)
+        # θ and P change only at parameter updates, at a fallback (θ frozen at its blend) and at a
+        # restart of the identification (θ = 0, P = P(0)): derive their figures then, not every cycle
+        # (this is called once per cycle for telemetry).
+        key = (self._updates, self._fallbacks, self._restarts)
+        if getattr(self, "_diag_at", None) != key:
+            self._diag_at = key
             if self._k_figures is not None:
                 self._diag_cache = self._k_figures(self._theta_f, self._P, self._nu, self._K, self.dt_s)
             else:

@@ -135,6 +135,32 @@ def test_stuck_sensor_triggers_the_rms_health_fallback(targets):
     assert np.max(np.abs(du[10_000:])) <= np.max(np.abs(du[:10_000]))
 
 
+def test_diagnostics_report_the_current_estimate_through_fallbacks_and_restarts(targets):
+    # stuck transducer at 10 s: fallbacks freeze θ and restarts set θ = 0, P = P(0) without a
+    # parameter update; theta_norm and cov_trace must follow the estimate every cycle (they were
+    # cached per (updates, fallbacks) and kept the old figures after a restart)
+    x_t = targets[1]
+    comp = create("osi", DT_S, {})
+    plant = ToyActuator(DT_S)
+    frozen = None
+    stale = 0
+    for i, target in enumerate(x_t):
+        if i == 10_000:
+            frozen = plant.measure()
+        u = comp.step(float(target), plant.measure() if frozen is None else frozen)
+        plant.advance(u)
+        d = comp.diagnostics()
+        if (d["theta_norm"] != pytest.approx(float(np.linalg.norm(comp._theta)), rel=1e-12, abs=1e-300)
+                or d["cov_trace"] != pytest.approx(float(np.trace(comp._P)), rel=1e-12)):
+            stale += 1
+    assert comp.diagnostics()["fallbacks"] == 4.0
+    assert stale == 0
+    # it ends off, at the initial state: θ = 0, trace P(0) = p0·n_u·(1 + 2·p0_ar_ratio)
+    p = comp.params
+    assert comp.diagnostics()["theta_norm"] == 0.0
+    assert comp.diagnostics()["cov_trace"] == pytest.approx(p.p0 * p.n_u * (1 + 2 * p.p0_ar_ratio), rel=1e-12)
+
+
 def test_plant_change_reconverges(targets):
     # lag 12 -> 18 ms at 8 s (total delay 14.5 -> 20.5 ms, beyond K*dt = 16 ms: seed Eq. 3 is then
     # violated, so full convergence is not guaranteed). Uncompensated J2 afterwards ≈ 100·ωτ = 19 %.
