@@ -128,8 +128,9 @@ class ControlLoop:
         self.lockstep = cfg.test.clock == "lockstep"
         self.law = DisplacementLaw(cfg.control, self.dt_s)
         self.comp = create_compensator(cfg.compensation.name, self.dt_s, cfg.compensation.params)
-        self._stale_is_missing = bool(getattr(self.comp, "STALE_MEASUREMENT_IS_MISSING", False))
-        self._stale_passed = int(getattr(self.comp, "STALE_CYCLES_PASSED", 0))
+        passed = self.comp.stale_cycles_passed()
+        self._stale_is_missing = passed is not None
+        self._stale_passed = int(passed) if passed is not None else 0
         self._stale_run = 0  # RUNNING cycles in a row without a new sample
         self._echo_wait_s = float(cfg.test.echo_wait_s)
         self.safety = sf.SafetyMonitor(cfg.safety, self.dt_s)

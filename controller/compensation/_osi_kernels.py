@@ -26,7 +26,7 @@ BAD_EQUATION = 4     # a non-finite or non-positive denominator or residual: no 
 
 
 def update(hist: np.ndarray, pos: int, D: int, nu: int, K: int, e_scaled: float, vscale: float,
-           floor2: float, lam: float, gate_vel: float, peak_m: float, gate_disp: float, allowed: bool,
+           floor2: float, normalize: bool, lam: float, gate_vel: float, peak_m: float, gate_disp: float, allowed: bool,
            trace_max: float, theta_max: float, P: np.ndarray, theta: np.ndarray, theta_prev: np.ndarray,
            theta_blend: np.ndarray, dtheta: np.ndarray, phi: np.ndarray, Pphi: np.ndarray) -> int:
     """One recursive pseudo-linear regression step, target y = Δu(n−D) + e(n), regressor φ(n−D).
@@ -58,8 +58,8 @@ def update(hist: np.ndarray, pos: int, D: int, nu: int, K: int, e_scaled: float,
         phi[3 * i + 2] = hist[r, 2]
         s2 += v * v
     y = -hist[pos - D, 0] + e_scaled
-    # normalized regression: weight 1/s^2 per equation (theta keeps its meaning)
-    s_norm = math.sqrt(s2 + floor2)
+    # normalized regression: weight 1/s^2 per equation (theta keeps its meaning); off: plain RLS
+    s_norm = math.sqrt(s2 + floor2) if normalize else 1.0
     for i in range(npar):
         phi[i] /= s_norm
     y /= s_norm
@@ -118,8 +118,8 @@ def update(hist: np.ndarray, pos: int, D: int, nu: int, K: int, e_scaled: float,
     return UPDATED
 
 
-UPDATE_SIGNATURE = ("int64(float64[:, ::1], int64, int64, int64, int64, float64, float64, float64, float64,"
-                    " float64, float64, float64, boolean, float64, float64, float64[:, ::1], float64[::1],"
+UPDATE_SIGNATURE = ("int64(float64[:, ::1], int64, int64, int64, int64, float64, float64, float64, boolean,"
+                    " float64, float64, float64, float64, boolean, float64, float64, float64[:, ::1], float64[::1],"
                     " float64[::1], float64[::1], float64[::1], float64[::1], float64[::1])")
 
 

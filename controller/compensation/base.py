@@ -54,15 +54,14 @@ class Compensator(ABC):
     Params: ClassVar[type] = NoParams
     #: The fixed diagnostic keys, in order (one telemetry column each).
     DIAGNOSTIC_KEYS: ClassVar[tuple[str, ...]] = ("delta_u_m", "healthy")
-    #: True: in real time (or with injected late feedback), a cycle without a new feedback frame
-    #: passes ``measured_m = NaN`` (the measurement of this sample is missing) instead of repeating
-    #: the last value, once more than :attr:`STALE_CYCLES_PASSED` such cycles came in a row. For
-    #: compensators that identify from the timing of the residual (OSI): a run of repeated samples is
-    #: a feedback outage they would learn a false lag from. False (default): they always get the last
-    #: measured value.
-    STALE_MEASUREMENT_IS_MISSING: ClassVar[bool] = False
-    #: Repeated samples in a row that are still passed as they are (see above).
-    STALE_CYCLES_PASSED: ClassVar[int] = 0
+    def stale_cycles_passed(self) -> int | None:
+        """How the loop passes a cycle without a new feedback frame (real time, or injected late
+        feedback): None (default) repeats the last measured value, always; an integer N repeats it
+        for the first N such cycles in a row and passes ``measured_m = NaN`` (the measurement of this
+        sample is missing) from the (N+1)-th on. For compensators that identify from the timing of
+        the residual (OSI): a run of repeated samples is a feedback outage they would learn a false
+        lag from. Read once, when the loop is built."""
+        return None
 
     def __init__(self, dt_s: float, **params: Any) -> None:
         if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) or not math.isfinite(dt_s) \

@@ -50,10 +50,12 @@ class OsiParams:
     disp_scale_m: float = param(1.0e-3, unit="m", gt=0.0,
                                 doc="regressor scaling unit: delta_u, K*dt*v and e are stored in "
                                     "units of disp_scale_m (all three groups are displacements)")
+    normalize: bool = param(True, doc="normalized RLS: each equation (phi, y) is divided by "
+                                      "s = sqrt(|velocity group of phi|^2 + norm_floor_m^2), so P does "
+                                      "not wind up as the amplitude decays; False: the plain RLS of the "
+                                      "seed")
     norm_floor_m: float = param(1.0e-4, unit="m", gt=0.0,
-                                doc="normalized RLS: each update is divided by "
-                                    "sqrt(|phi|^2 + norm_floor_m^2), so P does not wind up as the "
-                                    "amplitude decays")
+                                doc="floor of the normalization s (see normalize), in m before scaling")
     trace_max: float = param(20.0, gt=0.0,
                              doc="covariance trace limit (normalized units), a ratchet: trace(P) "
                                  "may never rise above max(trace_max, the lowest trace reached so "
@@ -95,6 +97,13 @@ class OsiParams:
                                          "breaks the loop through the specimen force with far less "
                                          "low-frequency lag than velocity_filter_hz")
     velocity_notch_q: float = param(1.0, gt=0.0, le=100.0, doc="quality factor of the velocity notch")
+    stale_cycles_passed: int = param(2, ge=0, le=1000,
+                                     doc="cycles in a row without a new feedback frame (real time) whose "
+                                         "repeated measurement is still used as it is; from the next one "
+                                         "on it is missing (e held, no identification from windows that "
+                                         "contain it). Feedback 1-2 cycles late is a lag the loop really "
+                                         "has; a longer run is an outage that would teach a false lag "
+                                         "(0: every repeated sample is missing; docs/osi.md)")
     max_reengage: int = param(3, ge=0, le=1000,
                               doc="re-engagements allowed after fallbacks; after that the "
                                   "compensator stays uncompensated (healthy = 0)")
@@ -155,14 +164,6 @@ class OnlineSystemIdentification(Compensator):
 
     name = "osi"
     Params = OsiParams
-    # A run of stale (repeated) measurements is a feedback outage: e would ramp with the target and
-    # teach a false lag, so it is missing (e held, no identification from windows that contain it).
-    # One or two repeated samples are passed as they are: feedback one or two cycles late is a lag
-    # the loop really has (the displacement law acts on the same sample), identified like the rest
-    # of it. Treating them as missing too paused identification for a whole window each; with 30 %
-    # of cycles late by 1-2 (a busy VM) OSI made no update at all (docs/osi.md).
-    STALE_MEASUREMENT_IS_MISSING = True
-    STALE_CYCLES_PASSED = 2
     DIAGNOSTIC_KEYS = ("delta_u_m", "healthy", "gain", "theta_norm", "cov_trace", "est_delay_s",
                        "rms_e_m", "rms_e_uncomp_m", "updates", "gated", "fallbacks", "nan_inputs")
 
@@ -229,6 +230,9 @@ class OnlineSystemIdentification(Compensator):
             raise ConfigError(f"expected {key} < the Nyquist frequency {0.5 / self.dt_s:g} Hz, got {freq_hz:g}",
                               key=key, source="compensator 'osi'")
         return SosFilter(design(freq_hz))
+
+    def stale_cycles_passed(self) -> int:
+        return int(self.params.stale_cycles_passed)
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
@@ -371,7 +375,7 @@ class OnlineSystemIdentification(Compensator):
             return
         p = self.params
         outcome = upd(self._hist, pos, self._D, self._nu, self._K, e / self._A, self._vscale, self._floor2,
-                      self._lam, p.gate_vel_m_per_s, self._peak_m, p.gate_disp_m,
+                      self.params.normalize, self._lam, p.gate_vel_m_per_s, self._peak_m, p.gate_disp_m,
                       self._state == _ENGAGED and n >= self._skip_until, self._trace_max, p.theta_max,
                       self._P, self._theta_f, self._theta_prev_f, self._theta_blend_f, self._dtheta_f,
                       self._phi_upd, self._Pphi)
@@ -410,7 +414,7 @@ class OnlineSystemIdentification(Compensator):
         y = -hist[pos - D, 0] + e / self._A  # (du(n-D) + e(n)) / A
         # normalized regression: weight 1/s^2 per equation (theta keeps its meaning)
         vgrp = phi_win[:, 1]
-        s_norm = math.sqrt(float(np.dot(vgrp, vgrp)) + self._floor2)
+        s_norm = math.sqrt(float(np.dot(vgrp, vgrp)) + self._floor2) if p.normalize else 1.0
         phi /= s_norm
         y /= s_norm
         P, Pphi, g, tmp = self._P, self._Pphi, self._gain_vec, self._tmp

@@ -157,10 +157,14 @@ def test_law_is_told_once_at_the_first_measurement_after_the_gap(monkeypatch, tm
     assert calls == [resumed + 1]
 
 
-def test_osi_gets_two_repeated_samples_as_they_are_and_longer_runs_as_missing(monkeypatch, tmp_path):
+@pytest.mark.parametrize("passed", [None, 0, 3])
+def test_osi_gets_two_repeated_samples_as_they_are_and_longer_runs_as_missing(monkeypatch, tmp_path, passed):
     """Late feedback in runs of up to 5 cycles: OSI's nan_inputs count the stale cycles beyond the
-    second of each run (STALE_CYCLES_PASSED), deterministically."""
+    first ``stale_cycles_passed`` (default 2) of each run, deterministically."""
     monkeypatch.setitem(SHORT, "hybrid.duration_s", 1.0)
+    if passed is not None:
+        monkeypatch.setitem(SHORT, "compensation.params.stale_cycles_passed", passed)
+    n_passed = 2 if passed is None else passed
     m = run_case(OSI, "pid", ["late_feedback:fraction=0.1,max_cycles=5,seed=2"], tmp_path / "run")
     assert m["final_state"] == "DONE"
     tel = read_telemetry(tmp_path / "run")
@@ -168,7 +172,7 @@ def test_osi_gets_two_repeated_samples_as_they_are_and_longer_runs_as_missing(mo
     stale = (tel["feedback_new"][running] == 0).astype(int)
     runs = np.diff(np.flatnonzero(np.diff(np.r_[0, stale, 0])).reshape(-1, 2), axis=1).ravel()
     assert runs.max() >= 4 and (runs <= 2).sum() > 10  # both kinds happened
-    assert int(tel["comp_nan_inputs"][running][-1]) == int(np.sum(np.maximum(runs - 2, 0)))
+    assert int(tel["comp_nan_inputs"][running][-1]) == int(np.sum(np.maximum(runs - n_passed, 0)))
 
 
 def test_jitter_is_what_the_timing_telemetry_and_the_late_indication_see(monkeypatch, tmp_path):

@@ -191,7 +191,7 @@ def test_stuck_sensor_trips_the_force_limit(hub_port, tmp_path):
 
 def test_osi_sees_a_run_of_cycles_without_new_feedback_as_missing_measurements(hub_port, tmp_path):
     """In real time a cycle without a new RIG_Feedback frame repeats the last measurement for the
-    law and the safety checks; OSI (STALE_MEASUREMENT_IS_MISSING) gets it too for the first two such
+    law and the safety checks; OSI gets it too for the first two (stale_cycles_passed) such
     cycles in a row (feedback 1-2 cycles late is a lag the loop has) and NaN from the third on (a
     feedback outage it must not identify from). Its nan_inputs counter then equals the RUNNING
     cycles without new feedback beyond the second of each run."""
