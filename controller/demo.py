@@ -1,10 +1,19 @@
-"""``rths demo``: the seed paper's virtual substructure test, without and with its compensation.
+"""``rths demo``: the seed paper's virtual substructure test, uncompensated, with OSI as published, and ours.
 
 One command shows the whole product: start the rig simulator as its own process (real time, the
-embedded default bus), run the vRTHS partition under El Centro at full scale twice — uncompensated
-and with the online-system-identification compensator (Nguyen & Dorka) — one run folder each, then
-one comparison report (phase plane as seed Fig. 6, floors and coupling force against the reference
-solution as seed Fig. 7) and the headline J1..J9 of both cases.
+embedded default bus), run the vRTHS partition under El Centro at full scale three times — one run
+folder each — then one comparison report (phase plane as seed Fig. 6, floors and coupling force
+against the reference solution as seed Fig. 7, the compensator settings that differ between the
+cases and what each does) and the headline J1..J9 of the three cases:
+
+* uncompensated;
+* OSI as published (Nguyen & Dorka): K from seed Eq. 3 with the identified lag, n_u 6, λ 0.98, the
+  plain RLS, no identification delay, no filter, and only the two safeguards without which it
+  diverges on this rig (``hybrid_vrths_elcentro_osi_as_published.toml`` names them);
+* OSI with the identification delay — our variant (K 2, D 15, 96 Hz notch, all safeguards).
+
+The control loop (P loop, load-pressure compensation) is the same in all three: they differ only in
+the compensator. docs/osi.md "OSI as published" measures each addition.
 
 The rig process is always terminated (in a ``finally``); with ``-i hub`` the loopback hub leaves by
 itself when its last client has gone. With ``--interface rigsim`` no process is started: the rig runs in-process on
@@ -36,7 +45,7 @@ DEMO_RIG_WATCHDOG_S = 0.2
 # Aborts that say nothing about the test itself (the machine stalled the processes); the demo runs
 # such a case once more if its time budget allows, and says so. Instability aborts are never retried.
 INFRASTRUCTURE_ABORTS = frozenset(("feedback_timeout", "rig_fault", "overrun_streak", "rig_not_ready"))
-DEMO_BUDGET_S = 170.0
+DEMO_BUDGET_S = 240.0  # three cases of ~45 s each plus rig start-ups leave room for one retry
 RIG_STOP_TIMEOUT_S = 15.0
 HEADLINE_KEYS = ("J1_ms", "J2_pct", "J3_pct", "J4_pct", "J5_pct", "J6_pct", "J7_pct", "J8_pct", "J9_pct")
 
@@ -61,8 +70,11 @@ class DemoCase:
     scenario: str
 
 
+#: The cases, in order; the last one is the demo's own OSI case (``rths demo`` probes it, the
+#: machine check of ``rths run`` uses it as the demo's workload).
 DEMO_CASES = (DemoCase("uncompensated", "hybrid_vrths_elcentro_none.toml"),
-              DemoCase("OSI (seed)", "hybrid_vrths_elcentro.toml"))
+              DemoCase("OSI as published", "hybrid_vrths_elcentro_osi_as_published.toml"),
+              DemoCase("OSI + identification delay (ours)", "hybrid_vrths_elcentro.toml"))
 
 
 def scenario_dir() -> Path:
@@ -204,7 +216,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     progress_factory:
         ``label -> (callback, close)`` for a per-run progress display, optional.
     overrides:
-        Extra dotted-key overrides applied to both test definitions (tests shorten the record).
+        Extra dotted-key overrides applied to every test definition (tests shorten the record).
     """
     from controller.report import build_comparison_report
     from controller.runner import run_test
@@ -217,7 +229,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     common: dict[str, Any] = {"test.clock": "lockstep" if inproc else "realtime", "output.report": False,
                               **DEMO_SAFETY}
     common.update(overrides or {})
-    # load and check both definitions before anything starts (bad input never moves the rig)
+    # load and check every definition before anything starts (bad input never moves the rig)
     configs = []
     for case in cases:
         path = scenario_path(case.scenario)
@@ -311,14 +323,15 @@ def _placement(cpu: int | None, rig_cpu: int | None, say: Callable[[str], None])
 def _check_machine(configs, *, inproc: bool, probe: bool, duration_s: float, realtime: bool, cpu: int | None,
                    force: bool, say: Callable[[str], None]) -> dict[str, Any]:
     """The machine check before anything starts: facts, and in real time the probe of the case with
-    the most work (the first compensated one) and its verdict."""
+    the most work (the last compensated one: OSI with K 2 updates every second cycle) and its verdict."""
     from controller.machine_verdict import CANNOT
     from controller.machine_probe import machine_check
 
     if inproc or not probe:
         check = machine_check(probe=False)
     else:
-        case, cfg, path = next(((c, g, p) for c, g, p in configs if g.compensation.name != "none"), configs[-1])
+        case, cfg, path = next(((c, g, p) for c, g, p in reversed(configs) if g.compensation.name != "none"),
+                               configs[-1])
         say(f"probing this machine for {duration_s:g} s with the per-cycle work of '{case.label}' "
             f"(nothing moves)")
         check = machine_check(cfg, path.parent, duration_s=duration_s, realtime=realtime, cpu=cpu)
@@ -340,7 +353,7 @@ def _fmt(v: Any, spec: str = ".2f") -> str:
 
 
 def format_summary(result: DemoResult) -> str:
-    """The headline numbers of both cases as a small text table."""
+    """The headline numbers of the cases as a small text table."""
     names = [c["label"] for c in result.cases]
     w = max([16] + [len(n) + 2 for n in names])
     lines = [f"{'':14s}" + "".join(f"{n:>{w}s}" for n in names)]

@@ -762,6 +762,19 @@ def build_comparison_report(run_dirs: Sequence[Path], labels: Sequence[str], out
         body.append(f'<div class="warn">{html.escape(note)}</div>')
     body.append("<h2>Metrics side by side</h2>")
     body.append(_table(["metric"] + list(labels), _comparison_rows(runs)))
+    try:
+        from controller.case_settings import differing_settings
+
+        settings = differing_settings([r.config for r in runs])
+    except Exception as err:  # noqa: BLE001 - a config this version cannot read must not lose the report
+        log.warning("settings table failed: %s", err, exc_info=True)
+        settings = []
+    if settings:
+        body.append("<h2>What differs between the cases</h2>")
+        body.append("<p>Each run's value (the registered default where its test definition sets none) and "
+                    "what the setting does. docs/osi.md (“OSI as published”) measures each step from the "
+                    "published method to ours in lockstep.</p>")
+        body.append(_table(["setting"] + list(labels) + ["what it does"], settings, numeric_from=99))
     body.append("<h2>Figures</h2>")
     body += [_img(p, c) for p, c in figs] or ["<p>No figures: no usable telemetry.</p>"]
     out_html.write_text(_page(title, body))

@@ -139,23 +139,27 @@ def test_rths_run_refuses_an_unstable_integration_step(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_demo_in_process_writes_both_runs_and_the_comparison(tmp_path):
+def test_demo_in_process_writes_the_three_runs_and_the_comparison(tmp_path):
     """The demo's pipeline on the in-process rig, with a short record (the full demo is slow)."""
     lines: list[str] = []
     result = run_demo(tmp_path / "demo", spec=_rigsim("default"), say=lines.append,
                       overrides={"hybrid.duration_s": 4.0, "hybrid.pad_s": 1.0, "output.can_log": "none"})
-    assert [c["compensator"] for c in result.cases] == ["none", "osi"]
+    assert [c["compensator"] for c in result.cases] == ["none", "osi", "osi"]
+    assert [c["label"] for c in result.cases] == ["uncompensated", "OSI as published",
+                                                  "OSI + identification delay (ours)"]
     for c in result.cases:
         assert (Path(c["run_dir"]) / "metrics.json").exists()
         assert (Path(c["run_dir"]) / "substructure.npz").exists()
         assert all(c["J"][k] is not None for k in ("J1_ms", "J2_pct", "J4_pct", "J6_pct", "J9_pct"))
     assert result.report is not None and result.report.exists()
-    assert "OSI" in result.report.read_text()
+    html = result.report.read_text()
+    assert "OSI as published" in html and "What differs between the cases" in html
+    assert "osi.k_lag" in html and "osi.normalize" in html  # the settings that differ, named
 
 
 @pytest.mark.slow
 def test_rths_demo_real_time_end_to_end(tmp_path, hub_port):
-    """`rths demo`: rig-sim as a process on the embedded default bus, both cases, report, no leftovers."""
+    """`rths demo`: rig-sim as a process on the embedded default bus, the three cases, report, no leftovers."""
     out = tmp_path / "demo"
     # --force: this tests the demo's pipeline; the machine check's verdict has its own tests
     proc = subprocess.run(program("rths") + ["demo", "--out", str(out), "--json", "--no-rt", "--force"],
@@ -163,7 +167,7 @@ def test_rths_demo_real_time_end_to_end(tmp_path, hub_port):
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout)
     assert Path(result["report"]).exists()
-    assert len(result["cases"]) == 2
+    assert len(result["cases"]) == 3
     for c in result["cases"]:
         assert (Path(c["run_dir"]) / "metrics.json").exists()
         if c["final_state"] != "DONE":  # an aborted case must say why, in the printout and report
