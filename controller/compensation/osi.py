@@ -39,14 +39,16 @@ class OsiParams:
                                      doc="RLS forgetting factor lambda per update (seed: 0.96-0.99); "
                                          "'lambda' is accepted as an alias")
     p0: float = param(1.0e4, gt=0.0, le=1.0e12,
-                      doc="initial covariance P(0) = p0*I in scaled regressor units")
+                      doc="initial covariance of the velocity group, in scaled regressor units: P(0) "
+                          "is diagonal, p0 on the v group and p0*p0_ar_ratio on the -delta_u and e "
+                          "groups")
     p0_ar_ratio: float = param(1.0e-6, gt=0.0, le=1.0,
                                doc="initial covariance of the -delta_u and e groups relative to p0 "
                                    "(the v group gets p0): the model starts as a velocity predictor "
                                    "and grows its ARMAX part from data")
     du_vel_factor: float = param(2.0, gt=0.0,
-                                 doc="bound |delta_u| <= du_vel_factor*K*dt*peak|v| (peak with 1 s "
-                                     "decay): the lead needed for a lag <= K*dt")
+                                 doc="bound |delta_u| <= du_vel_factor*max(K, D)*dt*peak|v| (peak with "
+                                     "1 s decay): twice the lead a lag of max(K, D)*dt needs")
     disp_scale_m: float = param(1.0e-3, unit="m", gt=0.0,
                                 doc="regressor scaling unit: delta_u, K*dt*v and e are stored in "
                                     "units of disp_scale_m (all three groups are displacements)")
@@ -57,7 +59,7 @@ class OsiParams:
     norm_floor_m: float = param(1.0e-4, unit="m", gt=0.0,
                                 doc="floor of the normalization s (see normalize), in m before scaling")
     trace_max: float = param(20.0, gt=0.0,
-                             doc="covariance trace limit (normalized units), a ratchet: trace(P) "
+                             doc="covariance trace limit (regressor units), a ratchet: trace(P) "
                                  "may never rise above max(trace_max, the lowest trace reached so "
                                  "far); P is scaled down when it would")
     gate_vel_m_per_s: float = param(1.0e-3, unit="m/s", ge=0.0,
@@ -72,8 +74,9 @@ class OsiParams:
     theta_max: float = param(1.0e3, gt=0.0,
                              doc="health: max |theta_i| (scaled units) before fallback")
     health_ratio: float = param(1.2, gt=0.0,
-                                doc="health: fall back when rms(e) > health_ratio * rms(K*dt*v) + "
-                                    "health_floor_m (K*dt*v estimates the uncompensated error)")
+                                doc="health: fall back when rms(e) > health_ratio * rms(max(K, D)*dt*v) "
+                                    "+ health_floor_m (max(K, D)*dt*v estimates the uncompensated error "
+                                    "of a lag that long)")
     health_floor_m: float = param(5.0e-5, unit="m", ge=0.0,
                                   doc="health: error floor (noise) added to the threshold")
     health_window_s: float = param(0.5, unit="s", gt=0.0,
@@ -152,9 +155,12 @@ class OnlineSystemIdentification(Compensator):
       D = ``id_delay`` (default K: DESIGN §6's reading). Seed Eq. 3 (K·dt ≥ lag) is what makes the
       target right; with ``id_delay`` set, it is D that must cover the lag and K can be shorter.
 
-    Safeguards (not in the seed): regressors scaled to O(1) by ``disp_scale_m``; trace(P) limited;
-    updates gated on excitation; |Δu| ≤ ``du_max_m``; a health monitor (non-finite or large θ, or
-    rms(e) above ``health_ratio``·rms(K·dt·v), the error a K-step lag would give) ramps Δu to 0 and,
+    Safeguards (not in the seed; docs/osi.md lists them and which ones the published method needs):
+    P(0) small on the −Δu and e groups (``p0_ar_ratio``); regressors scaled to O(1) by
+    ``disp_scale_m``; each equation normalized by its velocity group (``normalize``); trace(P)
+    ratcheted (``trace_max``); updates gated on excitation; |Δu| ≤ min(``du_max_m``,
+    ``du_vel_factor``·max(K, D)·dt·peak|v|); a health monitor (non-finite or large θ, or rms(e) above
+    ``health_ratio``·rms(max(K, D)·dt·v), the error a lag that long would give) ramps Δu to 0 and,
     after ``reengage_s``, restarts identification from θ = 0 (at most ``max_reengage`` times).
 
     The Δu stored in the history, used in φ and in the target y, is the applied (bounded, ramped)
