@@ -48,8 +48,12 @@ def _run_osi(comp: OnlineSystemIdentification, target: np.ndarray, measured: np.
     return out, diags
 
 
-@pytest.mark.parametrize("params", [DEMO_OSI, dict(k_lag=16), dict(k_lag=4, n_u=3, forgetting_factor=0.96)],
-                         ids=["demo", "seed-default", "short"])
+# the demo's "OSI as published" case: K = D = 15, the plain (unnormalized) RLS, no gate
+AS_PUBLISHED = dict(k_lag=15, id_delay=15, normalize=False, gate_vel_m_per_s=0.0, gate_disp_m=0.0)
+
+
+@pytest.mark.parametrize("params", [DEMO_OSI, dict(k_lag=16), dict(k_lag=4, n_u=3, forgetting_factor=0.96),
+                                    AS_PUBLISHED], ids=["demo", "seed-default", "short", "as-published"])
 def test_osi_compiled_equals_numpy(params):
     n = 12_000
     target, measured = _lagged_actuator(n, seed=3)
