@@ -321,3 +321,32 @@ def test_short_update_interval_with_identification_delay_beats_k_at_the_lag(targ
     diag = comp.diagnostics()
     assert diag["healthy"] == 1.0 and diag["fallbacks"] == 0.0
     assert diag["est_delay_s"] == pytest.approx(PLANT_DELAY_S, abs=1e-3)
+
+
+@pytest.mark.parametrize("params, delay", [
+    ({"k_lag": 16, "id_delay": 16}, 16),
+    ({"k_lag": 15, "id_delay": 15, "normalize": False, "gate_vel_m_per_s": 0.0, "gate_disp_m": 0.0}, 15),
+    ({"k_lag": 2, "id_delay": 15}, 15),
+], ids=["K16", "as-published", "K2-D15"])
+def test_pure_delay_converges_to_the_ideal_compensation(params, delay):
+    # actuator = a pure delay of D samples (u_m(n) = u_ctrl(n - D)): the ideal compensation is known
+    # exactly, Δu*(n) = u_c(n + D) − u_c(n) (docs/osi.md, regression target). The target (two sines,
+    # 1 and 2.3 Hz) is exactly predictable from its past, so identification can reach Δu*. The
+    # tracking error is e(n) = Δu*(n − D) − Δu(n − D), so rms(Δu − Δu*) / σ(u_c) is J2/100: the
+    # DESIGN §9 claim J2 ≤ 1 % bounds it; and Δu must be Δu* to within 5 % (θ = 0 would be 100 %).
+    n = 20_000
+    t = np.arange(n) * DT_S
+    x_t = np.clip(t, 0.0, 1.0) * (0.010 * np.sin(2 * np.pi * 1.0 * t) + 0.004 * np.sin(2 * np.pi * 2.3 * t + 0.4))
+    comp = create("osi", DT_S, params)
+    pipe = np.zeros(delay)
+    du = np.empty(n)
+    for i in range(n):
+        u = comp.step(float(x_t[i]), float(pipe[i % delay]))
+        pipe[i % delay] = u  # read back D steps later
+        du[i] = u - x_t[i]
+    ideal = x_t[delay:] - x_t[:-delay]
+    s = slice(10_000, n - delay)
+    err_rms = float(np.sqrt(np.mean((du[s] - ideal[s]) ** 2)))
+    assert err_rms <= 0.01 * float(np.std(x_t[s]))
+    assert err_rms <= 0.05 * float(np.sqrt(np.mean(ideal[s] ** 2)))
+    assert comp.diagnostics()["fallbacks"] == 0.0
