@@ -10,7 +10,7 @@ entries mutate the kernel and run that test with compilation on).
 
     python tools/mutation_check.py [--only NAME ...] [--list] [--markdown]
 
-A mutant is *killed* when pytest fails (``-x``: at the first failing test, which is reported); it
+The unmutated tree must pass every test list first. A mutant is *killed* when pytest fails (``-x``: at the first failing test, which is reported); it
 *survives* when every test passes. The file is restored in a ``finally`` even on Ctrl-C. Takes
 10-40 minutes on the project's VM (each surviving mutant runs its whole test list).
 """
@@ -121,6 +121,13 @@ def main(argv: list[str] | None = None) -> int:
         for m in todo:
             print(f"{m[0]:55s} {m[1]}")
         return 0
+    # the unmutated tree must pass every test list, or a "killed" mutant means nothing
+    for tests in dict.fromkeys(m[4] for m in todo):
+        env = dict(os.environ, RTHS_JIT="1" if tests == JIT_TESTS else "0")
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
+                              cwd=ROOT, env=env, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"the unmutated tree fails {' '.join(tests)}: {_first_failure(proc.stdout)}")
     rows = []
     for m in todo:
         r = run_one(*m)
