@@ -706,11 +706,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="The vRTHS benchmark (Silva et al. 2020): case-1 frame, El Centro at 40 %, the "
                     "benchmark plant (in-process rigsim, lockstep), nominal plus N seeded perturbed "
                     "plants, each compensator with its defaults. Prints a markdown J1..J9 table.",
-        epilog="The plant's lag is about 26 ms. OSI's registered defaults (k_lag 16 = its identification "
-               "delay) are the paper's; with the update interval short and the identification delay "
-               "from seed Eq. 3 it reaches the noise floor: --compensators osi --set osi.k_lag=2 "
-               "--set osi.id_delay=27 (docs/osi.md, 'Identification delay'). Anchors given the plant: "
-               "--set ats.delay_s=0.025 etc. (docs/benchmarks.md).")
+        epilog="The plant's lag is about 26 ms. OSI's registered defaults (k_lag 2, lag_s 15 ms: the "
+               "default rig's) need this plant's lag for the identification delay (seed Eq. 3): "
+               "--compensators osi --set osi.lag_s=0.0263 reaches the noise floor (docs/osi.md, "
+               "'Identification delay'); the paper's own setting is --set osi.k_lag=27 --set "
+               "osi.id_delay=27. Anchors given the plant: --set ats.delay_s=0.025 etc. (docs/benchmarks.md).")
     cliutil.add_common_arguments(p)
     p.add_argument("--perturbed", type=int, default=0, metavar="N",
                    help="also N perturbed plants, seeds 1..N (default 0)")
@@ -752,7 +752,7 @@ def build_parser() -> argparse.ArgumentParser:
     cliutil.add_bus_arguments(p)
     cliutil.add_common_arguments(p)
     p.add_argument("--compensators", metavar="A,B:K=V",
-                   help="comma-separated specs NAME[:KEY=VALUE...], e.g. none,osi,osi:k_lag=2,polynomial:order=1 (osi:k_lag=2 keeps the identification delay the sweep gives osi) "
+                   help="comma-separated specs NAME[:KEY=VALUE...], e.g. none,osi,osi:k_lag=15:id_delay=15,polynomial:order=1 (osi gets the sweep's lag as lag_s; a spec's own keys win) "
                         "(default: the scenario's list, else every registered compensator)")
     p.add_argument("--seeds", type=int, metavar="N", help="rig noise seeds 0..N-1 (default: the scenario's)")
     p.add_argument("--realtime", action="store_true",

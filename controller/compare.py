@@ -26,11 +26,11 @@ compensation, the scenario's rig, control law and rate) is made first; the fixed
 (``polynomial``, ``inverse``) and the initial delay of the adaptive ones (``adaptive_inverse``,
 ``ats``) get the delay it identifies *at the scenario's frequencies* (the band delays weighted by the
 target's power spectrum), and ``model_based`` gets the fitted 3-pole model. OSI gets what its own
-rule asks for: ``k_lag`` = the smallest K with K·dt >= the largest identified lag in the target's
-frequency band (seed Eq. 3), and the same value as its identification delay ``id_delay``, so that
-``osi:k_lag=2`` updates every 2 sub-steps with a target that has waited for the lag; it still
-starts from θ = 0. Parameters given in a compensator spec or
-in ``[compare.params.NAME]`` always win over identified ones.
+rule asks for: ``lag_s`` = the largest identified lag in the target's frequency band, so that its
+identification delay D is the smallest with D·dt >= that lag (seed Eq. 3, applied to D); its update
+interval stays the registered K 2. ``osi:k_lag=K:id_delay=K`` with K from Eq. 3 is the method as
+published. It still starts from θ = 0. Parameters given in a compensator spec or in
+``[compare.params.NAME]`` always win over identified ones.
 """
 from __future__ import annotations
 
@@ -386,10 +386,12 @@ def anchor_params(name: str, identified: Mapping[str, Any] | None) -> dict[str, 
     if name == "model_based" and identified.get("model_based_params"):
         return dict(identified["model_based_params"])
     if name == "osi" and identified.get("osi_k_lag"):
-        # seed Eq. 3 for the update interval and for the identification delay: a spec that sets a
-        # shorter k_lag (e.g. osi:k_lag=2) keeps the identification delay the lag asks for
-        k = int(identified["osi_k_lag"])
-        return {"k_lag": k, "id_delay": k}
+        # seed Eq. 3 for the identification delay: D = ceil(lag/dt) = osi_k_lag sub-steps (the
+        # update interval keeps its default or what the spec sets)
+        max_delay = identified.get("max_delay_s_at_target")
+        if max_delay is not None and math.isfinite(max_delay) and max_delay > 0:
+            return {"lag_s": float(max_delay)}
+        return {"id_delay": int(identified["osi_k_lag"])}
     return {}
 
 
@@ -640,7 +642,7 @@ def compare_markdown(result: Mapping[str, Any]) -> str:
     if ident:
         notes.append(f"anchors tuned by the sweep: delay {ident['delay_ms_at_target']:.2f} ms at the target's "
                      f"frequencies" + (", 3-pole model for model_based" if ident.get("model_based_params") else "")
-                     + (f"; OSI k_lag {ident['osi_k_lag']} from seed Eq. 3 (largest lag in the target's band "
+                     + (f"; OSI identification delay {ident['osi_k_lag']} sub-steps from seed Eq. 3 (largest lag in the target's band "
                         f"{ident['max_delay_ms_at_target']:.2f} ms)" if ident.get("osi_k_lag") else ""))
     verdict = verdict_text(rows)
     if verdict:

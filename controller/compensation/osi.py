@@ -26,14 +26,20 @@ _FALLBACK = 0
 
 @dataclasses.dataclass(frozen=True)
 class OsiParams:
-    k_lag: int = param(16, ge=1, le=1000,
-                       doc="update interval K in sub-steps; K*dt must be >= the largest actuator lag "
-                           "(seed Eq. 3)")
+    k_lag: int = param(2, ge=1, le=1000,
+                       doc="update interval K in sub-steps: theta is updated every K sub-steps and the "
+                           "regressor lags are K apart (seed Eqs. 4, 6). The seed's Eq. 3 (K*dt >= the "
+                           "largest lag) is met by the identification delay D instead (id_delay, lag_s), "
+                           "so K can be short: OSI then predicts K + lag ahead, not 2 x lag (docs/osi.md)")
+    lag_s: float = param(0.015, unit="s", gt=0.0, le=1.0,
+                         doc="largest actuator lag delta_t of seed Eq. 3; the identification delay is "
+                             "D = ceil(lag_s/dt) sub-steps unless id_delay is given. Default: the default "
+                             "rig's 14.5 ms at Kp 8; rths compare sets it from its sweep")
     id_delay: int = param(0, ge=0, le=1000,
-                          doc="identification delay D in sub-steps (0 = k_lag): the regression target "
-                              "is y = delta_u(n-D) + e(n), paired with phi(n-D). Seed Eq. 3's rule, "
-                              "D*dt >= the actuator lag, then applies to D, and k_lag (update interval "
-                              "and regressor spacing) may be shorter than the lag (docs/osi.md)")
+                          doc="identification delay D in sub-steps (0 = ceil(lag_s/dt)): the regression "
+                              "target is y = delta_u(n-D) + e(n), paired with phi(n-D). Seed Eq. 3's rule, "
+                              "D*dt >= the actuator lag, applies to D; id_delay = k_lag is the seed's "
+                              "reading (the target waits K sub-steps; docs/osi.md)")
     n_u: int = param(6, ge=1, le=20, doc="model order n_u: 3*n_u parameters (seed Eqs. 6-7)")
     forgetting_factor: float = param(0.98, gt=0.0, le=1.0,
                                      doc="RLS forgetting factor lambda per update (seed: 0.96-0.99); "
@@ -152,8 +158,9 @@ class OnlineSystemIdentification(Compensator):
 
           ε = y − φ(n−D)ᵀθ,  g = Pφ/(λ + φᵀPφ),  θ ← θ + g ε,  P ← (P − g φᵀP)/λ.
 
-      D = ``id_delay`` (default K: DESIGN §6's reading). Seed Eq. 3 (K·dt ≥ lag) is what makes the
-      target right; with ``id_delay`` set, it is D that must cover the lag and K can be shorter.
+      D = ``id_delay``, default ⌈``lag_s``/dt⌉. Seed Eq. 3 (K·dt ≥ lag) is what makes the target
+      right in DESIGN §6's reading (D = K); here it is D that covers the lag, and K (default 2) can
+      be shorter. ``id_delay = k_lag`` with K from Eq. 3 is the method as published.
 
     Safeguards (not in the seed; docs/osi.md lists them and which ones the published method needs):
     P(0) small on the −Δu and e groups (``p0_ar_ratio``); regressors scaled to O(1) by
@@ -190,7 +197,7 @@ class OnlineSystemIdentification(Compensator):
         self._trace_max = float(p.trace_max)
         # D: how long a sample waits for the residual that judges it; the lag it must cover is
         # max(K, D) sub-steps (the bound on delta_u and the health threshold scale with it)
-        self._D = int(p.id_delay) or self._K
+        self._D = int(p.id_delay) or max(1, int(math.ceil(p.lag_s / self.dt_s - 1e-9)))
         self._lead_s = max(self._K, self._D) * self.dt_s
         self._du_vel = p.du_vel_factor * self._lead_s
         self._floor2 = (p.norm_floor_m / self._A) ** 2

@@ -26,7 +26,7 @@ pytestmark = pytest.mark.integration
 
 #: three (k_lag, n_u, lambda) settings in the seed's ranges (docs/benchmarks.md "Robustness"): the
 #: seed's own, and the short update interval with the identification delay of this rig's 14.5 ms lag
-OSI_SETTINGS = ("osi:k_lag=16:n_u=6:lambda=0.98", "osi:k_lag=2:id_delay=15:n_u=6:lambda=0.98",
+OSI_SETTINGS = ("osi:k_lag=16:id_delay=16:n_u=6:lambda=0.98", "osi:k_lag=2:id_delay=15:n_u=6:lambda=0.98",
                 "osi:k_lag=2:id_delay=15:n_u=3:lambda=0.96")
 
 SHORT_SDOF = """
@@ -75,10 +75,12 @@ def test_compare_runs_every_spec_keeps_folders_and_tunes_the_anchors(tmp_path):
     assert 12.0 <= delay_ms <= 16.0
     assert rows["polynomial:order=1"]["params"]["delay_s"] == pytest.approx(delay_ms * 1e-3)
     assert rows["polynomial:order=1"]["params"]["order"] == 1  # the spec wins, the delay is added
-    # OSI is told only what seed Eq. 3 asks: K dt >= the largest lag in the target's band
-    assert "delay_s" not in rows["osi"]["params"]
-    k = rows["osi"]["params"]["k_lag"]
-    assert k == res["identified"]["osi_k_lag"] and (k - 1) * 1e-3 < res["identified"]["max_delay_ms_at_target"] * 1e-3 <= k * 1e-3
+    # OSI is told only what seed Eq. 3 asks: the largest lag in the target's band, which its
+    # identification delay D = ceil(lag/dt) covers
+    assert "delay_s" not in rows["osi"]["params"] and "k_lag" not in rows["osi"]["params"]
+    lag_s = rows["osi"]["params"]["lag_s"]
+    assert lag_s == pytest.approx(res["identified"]["max_delay_ms_at_target"] * 1e-3)
+    assert (res["identified"]["osi_k_lag"] - 1) * 1e-3 < lag_s <= res["identified"]["osi_k_lag"] * 1e-3
     for r in rows.values():
         assert r["all_done"]
         assert (Path(r["runs"][0]["run_dir"]) / "metrics.json").exists()

@@ -92,8 +92,9 @@ def test_anchor_params_give_the_delay_to_delay_anchors_and_the_model_to_model_ba
         assert cmp.anchor_params(name, ident) == {"delay_s": 0.0142}
     assert cmp.anchor_params("model_based", ident) == ident["model_based_params"]
     assert cmp.anchor_params("osi", ident) == {}  # the seed starts from theta = 0, no K identified
-    # seed Eq. 3, for the update interval and the identification delay
-    assert cmp.anchor_params("osi", {**ident, "osi_k_lag": 15}) == {"k_lag": 15, "id_delay": 15}
+    # seed Eq. 3 for the identification delay: the largest lag in the target's band (D = ceil(lag/dt))
+    assert cmp.anchor_params("osi", {**ident, "osi_k_lag": 15, "max_delay_s_at_target": 0.0146}) == {"lag_s": 0.0146}
+    assert cmp.anchor_params("osi", {**ident, "osi_k_lag": 15}) == {"id_delay": 15}
     assert cmp.anchor_params("none", ident) == {}
     assert cmp.anchor_params("polynomial", None) == {}
 

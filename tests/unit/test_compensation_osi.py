@@ -51,10 +51,10 @@ def test_uncompensated_plant_lags_by_its_analytic_delay(targets):
 @pytest.mark.parametrize("n_u", [3, 4, 6])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_osi_converges_to_small_error_and_no_delay(targets, n_u, seed):
-    # acceptance from the brief / DESIGN §9: J2 <= 2 % and |J1| <= 1 ms in steady state, with K = 16,
-    # lambda = 0.98; transducer noise 5 µm rms (DESIGN §4 LVDT chain)
+    # acceptance from the brief / DESIGN §9: J2 <= 2 % and |J1| <= 1 ms in steady state, with the
+    # seed's reading K = D = 16, lambda = 0.98; transducer noise 5 µm rms (DESIGN §4 LVDT chain)
     x_t = targets[seed]
-    comp, _, pos = _run("osi", {"k_lag": 16, "n_u": n_u, "lambda": 0.98}, x_t, noise_m=5e-6,
+    comp, _, pos = _run("osi", {"k_lag": 16, "id_delay": 16, "n_u": n_u, "lambda": 0.98}, x_t, noise_m=5e-6,
                         seed=seed)
     j2 = j2_percent(pos[STEADY], x_t[STEADY])
     delay = tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)
@@ -94,7 +94,8 @@ def test_forced_divergence_falls_back_and_stays_bounded(targets):
         du[i] = u - target
         healthy[i] = comp.diagnostics()["healthy"]
     v_peak = np.max(np.abs(np.diff(x_t))) / DT_S
-    bound = 2.0 * 16 * DT_S * v_peak  # defaults du_vel_factor = 2, K = 16
+    lead_steps = max(comp.params.k_lag, math.ceil(comp.params.lag_s / DT_S - 1e-9))  # max(K, D) = 15
+    bound = 2.0 * lead_steps * DT_S * v_peak  # default du_vel_factor = 2
     assert np.max(np.abs(du)) <= bound * (1 + 1e-9)
     diag = comp.diagnostics()
     assert diag["fallbacks"] >= 1
@@ -108,8 +109,8 @@ def test_forced_divergence_falls_back_and_stays_bounded(targets):
 
 
 def test_stuck_sensor_triggers_the_rms_health_fallback(targets):
-    # at 10 s the transducer freezes: e = u_c - const grows far beyond K*dt*rms(v) (the error a
-    # 16 ms lag would give). The monitor (running mean squares, time constant 0.5 s) must fall back
+    # at 10 s the transducer freezes: e = u_c - const grows far beyond D*dt*rms(v) (the error a
+    # 15 ms lag would give). The monitor (running mean squares, time constant 0.5 s) must fall back
     # within that time constant; each re-engagement (after reengage_s = 1 s) fails again, and after
     # max_reengage = 3 of them the compensator stays off: Δu exactly 0 once the 0.1 s ramp is over.
     x_t = targets[1]
@@ -219,7 +220,7 @@ def test_trace_ratchet_keeps_covariance_bounded(targets):
 
 
 def test_eq4_blend_is_linear_between_updates(targets):
-    comp = create("osi", DT_S, {"n_u": 3})
+    comp = create("osi", DT_S, {"n_u": 3, "k_lag": 16})
     plant = ToyActuator(DT_S)
     for target in targets[0][:4000]:
         plant.advance(comp.step(float(target), plant.measure()))
@@ -299,11 +300,16 @@ def test_velocity_notch_removes_a_96_hz_component_from_the_regressor():
     assert abs(spectrum[96.0][i2] / spectrum[0.0][i2] - 1.0) < 0.01
 
 
-def test_id_delay_zero_is_k_lag_exactly(targets):
+def test_id_delay_zero_is_seed_eq3_applied_to_lag_s(targets):
+    # D = ceil(lag_s/dt): the registered defaults (K 2, lag_s 15 ms) are K 2 with D 15, and a lag
+    # that is not a whole number of sub-steps rounds up (Eq. 3: D*dt >= the lag)
     x_t = targets[0][:6000]
-    _, cmd_default, _ = _run("osi", {"k_lag": 16}, x_t, noise_m=5e-6)
-    _, cmd_explicit, _ = _run("osi", {"k_lag": 16, "id_delay": 16}, x_t, noise_m=5e-6)
+    _, cmd_default, _ = _run("osi", {}, x_t, noise_m=5e-6)
+    _, cmd_explicit, _ = _run("osi", {"k_lag": 2, "id_delay": 15}, x_t, noise_m=5e-6)
     np.testing.assert_array_equal(cmd_default, cmd_explicit)
+    _, cmd_lag, _ = _run("osi", {"k_lag": 16, "lag_s": 0.0153}, x_t, noise_m=5e-6)
+    _, cmd_d16, _ = _run("osi", {"k_lag": 16, "id_delay": 16}, x_t, noise_m=5e-6)
+    np.testing.assert_array_equal(cmd_lag, cmd_d16)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -314,7 +320,7 @@ def test_short_update_interval_with_identification_delay_beats_k_at_the_lag(targ
     # Without the lead bound scaled by max(K, D) it would be clipped to 2 * 2 ms * |v|, far short.
     x_t = targets[seed]
     comp, _, pos = _run("osi", {"k_lag": 2, "id_delay": 15}, x_t, noise_m=5e-6, seed=seed)
-    _, _, pos_k16 = _run("osi", {"k_lag": 16}, x_t, noise_m=5e-6, seed=seed)
+    _, _, pos_k16 = _run("osi", {"k_lag": 16, "id_delay": 16}, x_t, noise_m=5e-6, seed=seed)
     j2 = j2_percent(pos[STEADY], x_t[STEADY])
     assert j2 <= j2_percent(pos_k16[STEADY], x_t[STEADY])
     assert abs(tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)) <= 1e-3
@@ -350,3 +356,74 @@ def test_pure_delay_converges_to_the_ideal_compensation(params, delay):
     assert err_rms <= 0.01 * float(np.std(x_t[s]))
     assert err_rms <= 0.05 * float(np.sqrt(np.mean(ideal[s] ** 2)))
     assert comp.diagnostics()["fallbacks"] == 0.0
+
+
+def _reference_osi(x_t, plant, *, K, D, n_u, lam, p0, ratio, A, floor_m, normalize, trace_max):
+    """docs/osi.md's equations written out plainly (no ring buffer, no kernels): Eqs. 1-7, the
+    regression target y = Δu(n−D) + e(n) with φ(n−D), the normalized RLS step with P kept
+    symmetric, P(0) split, the trace ratchet. Gates, bounds and the health monitor are left out
+    (the caller switches them off)."""
+    n = len(x_t)
+    npar = 3 * n_u
+    theta, theta_prev = np.zeros(npar), np.zeros(npar)
+    P = np.diag([p0 * (1.0 if j % 3 == 1 else ratio) for j in range(npar)])
+    du, v, e = np.zeros(n), np.zeros(n), np.zeros(n)
+    out = np.zeros(n)
+
+    def phi_at(m):  # φ(m): rows i = n_u..1 of [−Δu, v·K·dt, e]/A at m − iK (zero before the start)
+        rows = []
+        for i in range(n_u, 0, -1):
+            j = m - i * K
+            rows += [-du[j] / A, v[j] * K * DT_S / A, e[j] / A] if j >= 0 else [0.0, 0.0, 0.0]
+        return np.array(rows)
+
+    for k in range(n):
+        e[k] = x_t[k] - plant(out, k)
+        v[k] = (x_t[k] - x_t[k - 1]) / DT_S if k > 0 else 0.0
+        jj = k % K
+        if jj == 0 and k > 0:
+            theta_prev = theta.copy()
+            ph = phi_at(k - D)
+            y = ((du[k - D] if k - D >= 0 else 0.0) + e[k]) / A
+            s = math.sqrt(float(np.sum(ph[1::3] ** 2)) + (floor_m / A) ** 2) if normalize else 1.0
+            ph, y = ph / s, y / s
+            g = P @ ph / (lam + ph @ P @ ph)
+            theta = theta + g * (y - ph @ theta)
+            tr_old = float(np.trace(P))
+            P = (P - np.outer(g, ph @ P)) / lam
+            P = 0.5 * (P + P.T)
+            tr = float(np.trace(P))
+            if tr > trace_max and tr > tr_old:  # ratchet: no growth above max(limit, lowest so far)
+                P *= max(trace_max, tr_old) / tr
+        blend = theta_prev + (theta - theta_prev) * ((jj + 1) / K if k > 0 else 0.0)  # Eq. 4
+        du[k] = A * float(phi_at(k) @ blend)  # Eq. 5
+        out[k] = x_t[k] + du[k]  # Eq. 1
+    return out
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_the_equations_of_docs_osi_md_are_what_runs(targets, normalize):
+    # an actuator that gives 0.95 × the command 10 samples late (+ 20 µm noise) on the toy target,
+    # every safeguard that is not in the reference switched off (gates, bounds, health monitor): the
+    # compensator's command must be the plainly written equations' to rounding (1 pm; the rounding
+    # of the two orders of summation, carried through P, stays near 1e-13 m). K 2, D 10 (D != K, so
+    # the pairing at n − D is seen), n_u 3, λ 0.98.
+    n = 3000
+    x_t = targets[0][:n]
+    noise = 2e-5 * np.random.default_rng(4).standard_normal(n)
+
+    def plant(cmd, k):  # measured displacement at sample k from the commands before it
+        return (0.95 * cmd[k - 10] if k >= 10 else 0.0) + noise[k]
+
+    params = dict(k_lag=2, id_delay=10, n_u=3, forgetting_factor=0.98, p0=1e4, p0_ar_ratio=1e-6,
+                  normalize=normalize, norm_floor_m=1e-4, trace_max=20.0, gate_vel_m_per_s=0.0,
+                  gate_disp_m=0.0, du_vel_factor=1e6, du_max_m=10.0, health_ratio=1e6, theta_max=1e300)
+    comp = create("osi", DT_S, params)
+    got = np.zeros(n)
+    for k in range(n):
+        got[k] = comp.step(float(x_t[k]), plant(got, k))
+    ref = _reference_osi(x_t, plant, K=2, D=10, n_u=3, lam=0.98, p0=1e4, ratio=1e-6, A=1e-3,
+                         floor_m=1e-4, normalize=normalize, trace_max=20.0)
+    assert comp.diagnostics()["updates"] == (n - 1) // 2
+    assert np.max(np.abs(ref - x_t)) > 1e-3  # the identification moved the command by > 1 mm
+    np.testing.assert_allclose(got - x_t, ref - x_t, rtol=0, atol=1e-12)
