@@ -28,9 +28,10 @@ ROOT = Path(__file__).resolve().parent.parent
 OSI = "controller/compensation/osi.py"
 KERNELS = "controller/compensation/_osi_kernels.py"
 LOOP = "controller/loop.py"
+EQUATIONS = "tests/unit/test_osi_equations.py"  # first: the fast, targeted tests
 UNIT = "tests/unit/test_compensation_osi.py"
 CONTRACT = "tests/contract/test_compensators.py"
-OSI_TESTS = (UNIT, CONTRACT)
+OSI_TESTS = (EQUATIONS, UNIT, CONTRACT)
 JIT_TESTS = ("tests/unit/test_jit_kernels.py",)
 STALE_TESTS = ("tests/integration/test_ride_through.py::test_osi_gets_two_repeated_samples_as_they_are_and_longer_runs_as_missing",)
 
