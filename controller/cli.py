@@ -706,11 +706,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="The vRTHS benchmark (Silva et al. 2020): case-1 frame, El Centro at 40 %, the "
                     "benchmark plant (in-process rigsim, lockstep), nominal plus N seeded perturbed "
                     "plants, each compensator with its defaults. Prints a markdown J1..J9 table.",
-        epilog="The plant's lag is about 26 ms. OSI's registered defaults (k_lag 2, lag_s 15 ms: the "
-               "default rig's) need this plant's lag for the identification delay (seed Eq. 3): "
-               "--compensators osi --set osi.lag_s=0.0263 reaches the noise floor (docs/osi.md, "
-               "'Identification delay'); the paper's own setting is --set osi.k_lag=27 --set "
-               "osi.id_delay=27. Anchors given the plant: --set ats.delay_s=0.025 etc. (docs/benchmarks.md).")
+        epilog="The plant's lag is about 26 ms. OSI's registered defaults (k_lag 2, identification delay "
+               "from lag_s 15 ms) reach J2 2.71 % against the 2.55 % noise floor; seed Eq. 3 for this "
+               "plant is --set osi.lag_s=0.0263 (2.73 %), the paper's own setting --set osi.k_lag=27 "
+               "--set osi.id_delay=27 (docs/osi.md). Anchors given the plant: --set ats.delay_s=0.025 "
+               "etc. (docs/benchmarks.md).")
     cliutil.add_common_arguments(p)
     p.add_argument("--perturbed", type=int, default=0, metavar="N",
                    help="also N perturbed plants, seeds 1..N (default 0)")
