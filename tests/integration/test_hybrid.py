@@ -199,7 +199,8 @@ def test_benchmark_rig_file_serves_the_seeded_perturbed_plant(tmp_path):
 @pytest.mark.slow
 def test_benchmark_nominal_none_is_unstable_and_osi_beats_the_sample_controller():
     """Literature §1.6: the uncompensated 25 ms plant is unstable; the sample PI + lead controller
-    reaches J1 4.6 ms and J2 10.1 %. OSI must stay under both (DESIGN §9: "far under ~10 %")."""
+    reaches J1 4.6 ms and J2 10.1 %. OSI with its registered defaults must stay under both, and
+    within 1 pp of the noise floor (DESIGN §9)."""
     from controller.benchmark import run_benchmark
 
     result = run_benchmark(compensators=["none", "osi"])
@@ -209,4 +210,6 @@ def test_benchmark_nominal_none_is_unstable_and_osi_beats_the_sample_controller(
     osi = rows["osi"]
     assert osi["final_state"] == "DONE"
     assert abs(osi["J1_ms"]) < 4.6 and osi["J2_pct"] < 10.1
-    assert osi["J2_pct"] > osi["J2_noise_floor_pct"]  # nothing beats the noise floor
+    # DESIGN §9: with the defaults, J2 within 1 percentage point of the noise floor
+    assert osi["J2_noise_floor_pct"] < osi["J2_pct"] <= osi["J2_noise_floor_pct"] + 1.0
+    assert abs(osi["J1_ms"]) <= 0.5

@@ -51,15 +51,16 @@ def test_uncompensated_plant_lags_by_its_analytic_delay(targets):
 @pytest.mark.parametrize("n_u", [3, 4, 6])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_osi_converges_to_small_error_and_no_delay(targets, n_u, seed):
-    # acceptance from the brief / DESIGN §9: J2 <= 2 % and |J1| <= 1 ms in steady state, with the
-    # seed's reading K = D = 16, lambda = 0.98; transducer noise 5 µm rms (DESIGN §4 LVDT chain)
+    # the claim of docs/osi.md for this plant (J2 steady 0.15-0.37 % over n_u, seeds, noise) with
+    # margin: J2 <= 0.5 %, and DESIGN §9's |J1| <= 0.5 ms, with the seed's reading K = D = 16,
+    # lambda = 0.98; transducer noise 5 µm rms (DESIGN §4 LVDT chain)
     x_t = targets[seed]
     comp, _, pos = _run("osi", {"k_lag": 16, "id_delay": 16, "n_u": n_u, "lambda": 0.98}, x_t, noise_m=5e-6,
                         seed=seed)
     j2 = j2_percent(pos[STEADY], x_t[STEADY])
     delay = tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)
-    assert j2 <= 2.0
-    assert abs(delay) <= 1e-3
+    assert j2 <= 0.5
+    assert abs(delay) <= 0.5e-3
     diag = comp.diagnostics()
     assert diag["healthy"] == 1.0 and diag["fallbacks"] == 0.0
     # the identified quasi-static lead matches the plant delay (Δu ≈ τ v), within 1 ms
@@ -73,8 +74,10 @@ def test_osi_never_ends_worse_than_uncompensated(targets, params, seed):
     noise_m = 2e-5  # 4x the default LVDT noise
     _, _, pos_none = _run("none", {}, x_t, noise_m=noise_m, seed=seed)
     _, _, pos_osi = _run("osi", params, x_t, noise_m=noise_m, seed=seed)
+    # "never worse" as docs/osi.md claims it: at most 0.1 x the uncompensated J2, over the whole
+    # run (start-up included), the second half and the last quarter
     for part in (slice(None), STEADY, slice(15_000, None)):
-        assert j2_percent(pos_osi[part], x_t[part]) < j2_percent(pos_none[part], x_t[part])
+        assert j2_percent(pos_osi[part], x_t[part]) <= 0.1 * j2_percent(pos_none[part], x_t[part])
 
 
 def test_forced_divergence_falls_back_and_stays_bounded(targets):
