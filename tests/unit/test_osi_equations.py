@@ -163,3 +163,25 @@ def test_fallback_ramps_the_gain_down_linearly(targets):
     ramp = np.asarray(gains[k:k + 101])
     np.testing.assert_allclose(ramp, 1.0 - DT_S / 0.1 * np.arange(101), atol=1e-9)
     assert gains[k + 100] == 0.0
+
+
+def test_the_history_holds_the_applied_delta_u_through_ramps(targets):
+    # docs/osi.md: the Δu in φ and in the target y is the applied one (after the bound and the
+    # fallback/re-engage ramps), so that y = Δu(n−D) + e(n) stays the compensation that would have
+    # been right. Stuck transducer at 10 s: the gain ramps down and, 1 s later, up again; at every
+    # sub-step the stored −Δu row must be the command's Δu (out − u_c), to rounding.
+    x_t = targets[1][:14_000]
+    comp = create("osi", DT_S, {})
+    plant = ToyActuator(DT_S)
+    frozen = None
+    ramping = 0
+    A = comp.params.disp_scale_m
+    for i, target in enumerate(x_t):
+        if i == 10_000:
+            frozen = plant.measure()
+        u = comp.step(float(target), plant.measure() if frozen is None else frozen)
+        plant.advance(u)
+        stored = -A * comp._hist[(comp._n - 1) % comp._L + comp._L, 0]
+        assert stored == pytest.approx(u - float(target), abs=1e-15)  # u − u_c rounds at ~1e-18 m
+        ramping += 0.0 < comp.diagnostics()["gain"] < 1.0
+    assert comp.diagnostics()["fallbacks"] >= 2 and ramping >= 150  # both ramps happened
