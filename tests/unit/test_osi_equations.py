@@ -185,3 +185,22 @@ def test_the_history_holds_the_applied_delta_u_through_ramps(targets):
         assert stored == pytest.approx(u - float(target), abs=1e-15)  # u − u_c rounds at ~1e-18 m
         ramping += 0.0 < comp.diagnostics()["gain"] < 1.0
     assert comp.diagnostics()["fallbacks"] >= 2 and ramping >= 150  # both ramps happened
+
+
+def test_a_non_finite_model_output_is_dropped_at_once(targets):
+    # docs/osi.md "no non-finite output": a non-finite Δu from the model is replaced by 0 and the
+    # compensator falls back at once (θ, P reset); nothing non-finite reaches the command or the
+    # history that the next regressors are built from
+    comp = create("osi", DT_S, {})
+    plant = ToyActuator(DT_S)
+    for target in targets[0][:3001]:
+        plant.advance(comp.step(float(target), plant.measure()))
+    assert comp.diagnostics()["fallbacks"] == 0.0 and comp.diagnostics()["updates"] > 0
+    assert comp._n % comp.params.k_lag != 0  # the next sub-step is no update (which would reset the blend)
+    comp._theta_blend[:] = np.inf  # what an overflow in the blend would leave
+    x = float(targets[0][3001])
+    u = comp.step(x, plant.measure())
+    assert u == x  # Δu = 0 exactly, not the ramp
+    d = comp.diagnostics()
+    assert d["fallbacks"] == 1.0 and d["healthy"] == 0.0 and d["gain"] == 0.0
+    assert np.all(np.isfinite(comp._hist)) and np.all(np.isfinite(comp._theta_blend))
