@@ -38,7 +38,7 @@ STALE_TESTS = ("tests/integration/test_ride_through.py::test_osi_gets_two_repeat
 # (name, file, original, broken, tests)
 MUTANTS: list[tuple[str, str, str, str, tuple[str, ...]]] = [
     ("normalization off", OSI, "        phi /= s_norm\n        y /= s_norm\n", "", OSI_TESTS),
-    ("normalization by the full |phi|", OSI, "        vgrp = phi_win[:, 1]\n",
+    ("normalization by the full norm of phi", OSI, "        vgrp = phi_win[:, 1]\n",
      "        vgrp = phi_win.reshape(-1)\n", OSI_TESTS),
     ("regressor scaling of v (no K*dt)", OSI, "        self._vscale = self._K * self.dt_s / self._A",
      "        self._vscale = 1.0 / self._A", OSI_TESTS),
