@@ -51,15 +51,16 @@ def test_uncompensated_plant_lags_by_its_analytic_delay(targets):
 @pytest.mark.parametrize("n_u", [3, 4, 6])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_osi_converges_to_small_error_and_no_delay(targets, n_u, seed):
-    # acceptance from the brief / DESIGN §9: J2 <= 2 % and |J1| <= 1 ms in steady state, with K = 16,
+    # the claim of docs/osi.md for this plant (J2 steady 0.15-0.37 % over n_u, seeds, noise) with
+    # margin: J2 <= 0.5 %, and DESIGN §9's |J1| <= 0.5 ms, with the seed's reading K = D = 16,
     # lambda = 0.98; transducer noise 5 µm rms (DESIGN §4 LVDT chain)
     x_t = targets[seed]
-    comp, _, pos = _run("osi", {"k_lag": 16, "n_u": n_u, "lambda": 0.98}, x_t, noise_m=5e-6,
+    comp, _, pos = _run("osi", {"k_lag": 16, "id_delay": 16, "n_u": n_u, "lambda": 0.98}, x_t, noise_m=5e-6,
                         seed=seed)
     j2 = j2_percent(pos[STEADY], x_t[STEADY])
     delay = tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)
-    assert j2 <= 2.0
-    assert abs(delay) <= 1e-3
+    assert j2 <= 0.5
+    assert abs(delay) <= 0.5e-3
     diag = comp.diagnostics()
     assert diag["healthy"] == 1.0 and diag["fallbacks"] == 0.0
     # the identified quasi-static lead matches the plant delay (Δu ≈ τ v), within 1 ms
@@ -73,8 +74,10 @@ def test_osi_never_ends_worse_than_uncompensated(targets, params, seed):
     noise_m = 2e-5  # 4x the default LVDT noise
     _, _, pos_none = _run("none", {}, x_t, noise_m=noise_m, seed=seed)
     _, _, pos_osi = _run("osi", params, x_t, noise_m=noise_m, seed=seed)
+    # "never worse" as docs/osi.md claims it: at most 0.1 x the uncompensated J2, over the whole
+    # run (start-up included), the second half and the last quarter
     for part in (slice(None), STEADY, slice(15_000, None)):
-        assert j2_percent(pos_osi[part], x_t[part]) < j2_percent(pos_none[part], x_t[part])
+        assert j2_percent(pos_osi[part], x_t[part]) <= 0.1 * j2_percent(pos_none[part], x_t[part])
 
 
 def test_forced_divergence_falls_back_and_stays_bounded(targets):
@@ -94,7 +97,8 @@ def test_forced_divergence_falls_back_and_stays_bounded(targets):
         du[i] = u - target
         healthy[i] = comp.diagnostics()["healthy"]
     v_peak = np.max(np.abs(np.diff(x_t))) / DT_S
-    bound = 2.0 * 16 * DT_S * v_peak  # defaults du_vel_factor = 2, K = 16
+    lead_steps = max(comp.params.k_lag, math.ceil(comp.params.lag_s / DT_S - 1e-9))  # max(K, D) = 15
+    bound = 2.0 * lead_steps * DT_S * v_peak  # default du_vel_factor = 2
     assert np.max(np.abs(du)) <= bound * (1 + 1e-9)
     diag = comp.diagnostics()
     assert diag["fallbacks"] >= 1
@@ -108,8 +112,8 @@ def test_forced_divergence_falls_back_and_stays_bounded(targets):
 
 
 def test_stuck_sensor_triggers_the_rms_health_fallback(targets):
-    # at 10 s the transducer freezes: e = u_c - const grows far beyond K*dt*rms(v) (the error a
-    # 16 ms lag would give). The monitor (running mean squares, time constant 0.5 s) must fall back
+    # at 10 s the transducer freezes: e = u_c - const grows far beyond D*dt*rms(v) (the error a
+    # 15 ms lag would give). The monitor (running mean squares, time constant 0.5 s) must fall back
     # within that time constant; each re-engagement (after reengage_s = 1 s) fails again, and after
     # max_reengage = 3 of them the compensator stays off: Δu exactly 0 once the 0.1 s ramp is over.
     x_t = targets[1]
@@ -133,6 +137,32 @@ def test_stuck_sensor_triggers_the_rms_health_fallback(targets):
     last_fallback = np.flatnonzero(healthy == 1.0)[-1] + 1
     assert np.all(du[last_fallback + 100:] == 0.0)
     assert np.max(np.abs(du[10_000:])) <= np.max(np.abs(du[:10_000]))
+
+
+def test_diagnostics_report_the_current_estimate_through_fallbacks_and_restarts(targets):
+    # stuck transducer at 10 s: fallbacks freeze θ and restarts set θ = 0, P = P(0) without a
+    # parameter update; theta_norm and cov_trace must follow the estimate every cycle (they were
+    # cached per (updates, fallbacks) and kept the old figures after a restart)
+    x_t = targets[1]
+    comp = create("osi", DT_S, {})
+    plant = ToyActuator(DT_S)
+    frozen = None
+    stale = 0
+    for i, target in enumerate(x_t):
+        if i == 10_000:
+            frozen = plant.measure()
+        u = comp.step(float(target), plant.measure() if frozen is None else frozen)
+        plant.advance(u)
+        d = comp.diagnostics()
+        if (d["theta_norm"] != pytest.approx(float(np.linalg.norm(comp._theta)), rel=1e-12, abs=1e-300)
+                or d["cov_trace"] != pytest.approx(float(np.trace(comp._P)), rel=1e-12)):
+            stale += 1
+    assert comp.diagnostics()["fallbacks"] == 4.0
+    assert stale == 0
+    # it ends off, at the initial state: θ = 0, trace P(0) = p0·n_u·(1 + 2·p0_ar_ratio)
+    p = comp.params
+    assert comp.diagnostics()["theta_norm"] == 0.0
+    assert comp.diagnostics()["cov_trace"] == pytest.approx(p.p0 * p.n_u * (1 + 2 * p.p0_ar_ratio), rel=1e-12)
 
 
 def test_plant_change_reconverges(targets):
@@ -193,7 +223,7 @@ def test_trace_ratchet_keeps_covariance_bounded(targets):
 
 
 def test_eq4_blend_is_linear_between_updates(targets):
-    comp = create("osi", DT_S, {"n_u": 3})
+    comp = create("osi", DT_S, {"n_u": 3, "k_lag": 16})
     plant = ToyActuator(DT_S)
     for target in targets[0][:4000]:
         plant.advance(comp.step(float(target), plant.measure()))
@@ -273,11 +303,16 @@ def test_velocity_notch_removes_a_96_hz_component_from_the_regressor():
     assert abs(spectrum[96.0][i2] / spectrum[0.0][i2] - 1.0) < 0.01
 
 
-def test_id_delay_zero_is_k_lag_exactly(targets):
+def test_id_delay_zero_is_seed_eq3_applied_to_lag_s(targets):
+    # D = ceil(lag_s/dt): the registered defaults (K 2, lag_s 15 ms) are K 2 with D 15, and a lag
+    # that is not a whole number of sub-steps rounds up (Eq. 3: D*dt >= the lag)
     x_t = targets[0][:6000]
-    _, cmd_default, _ = _run("osi", {"k_lag": 16}, x_t, noise_m=5e-6)
-    _, cmd_explicit, _ = _run("osi", {"k_lag": 16, "id_delay": 16}, x_t, noise_m=5e-6)
+    _, cmd_default, _ = _run("osi", {}, x_t, noise_m=5e-6)
+    _, cmd_explicit, _ = _run("osi", {"k_lag": 2, "id_delay": 15}, x_t, noise_m=5e-6)
     np.testing.assert_array_equal(cmd_default, cmd_explicit)
+    _, cmd_lag, _ = _run("osi", {"k_lag": 16, "lag_s": 0.0153}, x_t, noise_m=5e-6)
+    _, cmd_d16, _ = _run("osi", {"k_lag": 16, "id_delay": 16}, x_t, noise_m=5e-6)
+    np.testing.assert_array_equal(cmd_lag, cmd_d16)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -288,10 +323,40 @@ def test_short_update_interval_with_identification_delay_beats_k_at_the_lag(targ
     # Without the lead bound scaled by max(K, D) it would be clipped to 2 * 2 ms * |v|, far short.
     x_t = targets[seed]
     comp, _, pos = _run("osi", {"k_lag": 2, "id_delay": 15}, x_t, noise_m=5e-6, seed=seed)
-    _, _, pos_k16 = _run("osi", {"k_lag": 16}, x_t, noise_m=5e-6, seed=seed)
+    _, _, pos_k16 = _run("osi", {"k_lag": 16, "id_delay": 16}, x_t, noise_m=5e-6, seed=seed)
     j2 = j2_percent(pos[STEADY], x_t[STEADY])
     assert j2 <= j2_percent(pos_k16[STEADY], x_t[STEADY])
     assert abs(tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)) <= 1e-3
     diag = comp.diagnostics()
     assert diag["healthy"] == 1.0 and diag["fallbacks"] == 0.0
     assert diag["est_delay_s"] == pytest.approx(PLANT_DELAY_S, abs=1e-3)
+
+
+@pytest.mark.parametrize("params, delay", [
+    ({"k_lag": 16, "id_delay": 16}, 16),
+    ({"k_lag": 15, "id_delay": 15, "normalize": False, "gate_vel_m_per_s": 0.0, "gate_disp_m": 0.0}, 15),
+    ({"k_lag": 2, "id_delay": 15}, 15),
+], ids=["K16", "as-published", "K2-D15"])
+def test_pure_delay_converges_to_the_ideal_compensation(params, delay):
+    # actuator = a pure delay of D samples (u_m(n) = u_ctrl(n - D)): the ideal compensation is known
+    # exactly, Δu*(n) = u_c(n + D) − u_c(n) (docs/osi.md, regression target). The target (two sines,
+    # 1 and 2.3 Hz) is exactly predictable from its past, so identification can reach Δu*. The
+    # tracking error is e(n) = Δu*(n − D) − Δu(n − D), so rms(Δu − Δu*) / σ(u_c) is J2/100: the
+    # DESIGN §9 claim J2 ≤ 1 % bounds it; and Δu must be Δu* to within 5 % (θ = 0 would be 100 %).
+    n = 20_000
+    t = np.arange(n) * DT_S
+    x_t = np.clip(t, 0.0, 1.0) * (0.010 * np.sin(2 * np.pi * 1.0 * t) + 0.004 * np.sin(2 * np.pi * 2.3 * t + 0.4))
+    comp = create("osi", DT_S, params)
+    pipe = np.zeros(delay)
+    du = np.empty(n)
+    for i in range(n):
+        u = comp.step(float(x_t[i]), float(pipe[i % delay]))
+        pipe[i % delay] = u  # read back D steps later
+        du[i] = u - x_t[i]
+    ideal = x_t[delay:] - x_t[:-delay]
+    s = slice(10_000, n - delay)
+    err_rms = float(np.sqrt(np.mean((du[s] - ideal[s]) ** 2)))
+    assert err_rms <= 0.01 * float(np.std(x_t[s]))
+    assert err_rms <= 0.05 * float(np.sqrt(np.mean(ideal[s] ** 2)))
+    assert comp.diagnostics()["fallbacks"] == 0.0
+
