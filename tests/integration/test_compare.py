@@ -169,35 +169,45 @@ def test_forced_divergence_over_the_rig_hands_over_to_the_fallback(tmp_path):
     assert e_wild == pytest.approx(e_none, rel=0.1)
 
 
+PUBLISHED_K_D = "osi:k_lag=16:id_delay=16"  # seed Eq. 3: K = D covering the 15 ms lag
+
+
 def test_osi_reconverges_after_a_specimen_stiffness_step(tmp_path):
     """Specimen stiffness 1.19e6 -> 2.5e6 N/m at RUNNING time 6 s (rig time 7 s). Re-converged means:
     from 2 s after the step on, OSI tracks as well as it does on a rig that had 2.5e6 N/m all along
-    (same target, same noise seed: only the identification history differs), with no fallback."""
+    (same target, same noise seed: only the identification history differs), with no fallback.
+
+    That holds for the seed's setting (K = D from Eq. 3). The default (K 2, D from the sweep's lag)
+    tracks better after the step in absolute terms, but its D stays the one the pre-test sweep chose
+    for the softer specimen while the reference's sweep chose it for the stiffer one, so it is held
+    to "no worse than the seed's setting" (docs/osi.md, "Defaults")."""
     text = (scenario_dir() / "rig_stiffness_step.toml").read_text()
     step_rig = tmp_path / "rig_step.toml"
     step_rig.write_text(text.replace("step_time_s = 17.0", "step_time_s = 7.0"))
     const_rig = tmp_path / "rig_const.toml"
     const_rig.write_text(text.replace('kind = "stiffness_step"', 'kind = "linear"')
                          .replace("stiffness_n_per_m = 1.19e6", "stiffness_n_per_m = 2.5e6"))
-    specs = [cmp.parse_compensator_spec(s) for s in ("none", "osi")]
+    specs = [cmp.parse_compensator_spec(s) for s in ("none", PUBLISHED_K_D, "osi")]
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     # 10 mm peak: 25 kN on the stiffer specimen, inside the controller's 30 kN force limit
     kw = {"duration": 16.0, "extra": "event_s = 6.0", "peak_m": 0.010}
     step = cmp.run_compare(_scenario(tmp_path / "a", rig=str(step_rig), **kw), specs=specs,
                            out_dir=tmp_path / "out_step", plots=False)
-    const = cmp.run_compare(_scenario(tmp_path / "b", rig=str(const_rig), **kw), specs=specs[1:],
+    const = cmp.run_compare(_scenario(tmp_path / "b", rig=str(const_rig), **kw), specs=specs[1:2],
                             out_dir=tmp_path / "out_const", plots=False)
-    osi, none = _by_name(step)["osi"], _by_name(step)["none"]
-    ref = _by_name(const)["osi"]
-    assert osi["all_done"] and osi["fallbacks"] == 0
+    seed, osi, none = _by_name(step)[PUBLISHED_K_D], _by_name(step)["osi"], _by_name(step)["none"]
+    ref = _by_name(const)[PUBLISHED_K_D]
+    assert seed["all_done"] and seed["fallbacks"] == 0 and osi["all_done"] and osi["fallbacks"] == 0
     # uncompensated, the step is felt: the lag grows (J2 ~ 2 pi f tau rises after the step)
     assert none["J2_after_event_pct"] > none["J2_before_event_pct"]
     # while re-converging the error stays far below the uncompensated one ...
-    assert osi["J2_after_event_pct"] < 0.2 * none["J2_after_event_pct"]
+    for case in (seed, osi):
+        assert case["J2_after_event_pct"] < 0.2 * none["J2_after_event_pct"]
     # ... and afterwards it is that of a compensator that never saw a change (20 %: one
     # forgetting memory, 1/(1 - 0.98) updates = 0.8 s, is far shorter than the 8 s compared)
-    assert osi["J2_steady_after_event_pct"] <= 1.2 * ref["J2_steady_after_event_pct"]
+    assert seed["J2_steady_after_event_pct"] <= 1.2 * ref["J2_steady_after_event_pct"]
+    assert osi["J2_steady_after_event_pct"] <= seed["J2_steady_after_event_pct"]
 
 
 def test_realtime_compare_over_the_hub(hub_port, tmp_path):
