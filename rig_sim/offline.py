@@ -14,47 +14,7 @@ import numpy as np
 
 from rig_sim.config import RigConfig
 from rig_sim.plant import build_plant
-
-
-# ------------------------------------------------------------------------------------------------
-# delay estimation
-# ------------------------------------------------------------------------------------------------
-def xcorr_delay_s(target: np.ndarray, measured: np.ndarray, rate_hz: float,
-                  max_delay_s: float = 0.1) -> float:
-    """Delay of ``measured`` behind ``target`` by cross-correlation, with sub-sample resolution.
-
-    Notes
-    -----
-    As J1 of the vRTHS benchmark (literature §1.5) but uncapped and refined: for lags
-    ``j = 0..J`` the Pearson correlation ``c(j) = corr(x_m[j:], x_t[:N−j])`` is computed; around its
-    maximum ``j*`` a parabola through ``c(j*−1), c(j*), c(j*+1)`` gives
-    ``δ = ½(c₋ − c₊)/(c₋ − 2c₀ + c₊)`` and the delay ``(j* + δ)/rate``. A negative lag (lead) is
-    searched too (``j < 0`` correlates ``x_m[:N+j]`` with ``x_t[−j:]``).
-    """
-    t = np.asarray(target, dtype=float)
-    m = np.asarray(measured, dtype=float)
-    if t.shape != m.shape or t.ndim != 1:
-        raise ValueError(f"expected two 1-D arrays of equal length, got {t.shape} and {m.shape}")
-    n = t.size
-    jmax = int(min(round(max_delay_s * rate_hz), n // 2 - 1))
-    if jmax < 2:
-        raise ValueError(f"expected at least 6 samples and max_delay_s >= 2 samples, got n={n}")
-    lags = np.arange(-jmax, jmax + 1)
-    c = np.empty(lags.size)
-    for i, j in enumerate(lags):
-        a, b = (m[j:], t[:n - j]) if j >= 0 else (m[:n + j], t[-j:])
-        a = a - a.mean()
-        b = b - b.mean()
-        den = math.sqrt(float(a @ a) * float(b @ b))
-        c[i] = float(a @ b) / den if den > 0 else 0.0
-    k = int(np.argmax(c))
-    delta = 0.0
-    if 0 < k < c.size - 1:
-        cm, c0, cp = c[k - 1], c[k], c[k + 1]
-        den = cm - 2.0 * c0 + cp
-        if den < 0:
-            delta = 0.5 * (cm - cp) / den
-    return (lags[k] + delta) / rate_hz
+from rths_common.delay import tracking_delay_s
 
 
 def single_bin_response(u: np.ndarray, y: np.ndarray, freq_hz: float, rate_hz: float) -> complex:
@@ -232,7 +192,7 @@ def closed_loop_frf(config: RigConfig, kp_v_per_v: float, freqs_hz: Sequence[flo
     -------
     FrfResult
         Amplitude ratio and phase (single DFT bin over the window) and the effective delay by
-        cross-correlation (:func:`xcorr_delay_s`, search up to half a period or 100 ms).
+        cross-correlation (:func:`rths_common.delay.tracking_delay_s`, search up to half a period or 100 ms).
     """
     if not kp_v_per_v > 0:
         raise ValueError(f"expected kp_v_per_v > 0, got {kp_v_per_v!r}")
@@ -255,7 +215,7 @@ def closed_loop_frf(config: RigConfig, kp_v_per_v: float, freqs_hz: Sequence[flo
         h = single_bin_response(rw, yw, f, rate_hz)
         amp[i] = abs(h)
         ph[i] = math.degrees(math.atan2(h.imag, h.real))
-        dx[i] = xcorr_delay_s(rw, yw, rate_hz, max_delay_s=min(0.1, 0.45 / f))
+        dx[i] = tracking_delay_s(yw, rw, 1.0 / rate_hz, max_delay_s=min(0.1, 0.45 / f))[0]
     delay_phase = -np.radians(ph) / (2 * np.pi * freqs)
     return FrfResult(freqs, amp, ph, dx, delay_phase, float(kp_v_per_v), float(rate_hz), float(amplitude_m),
                      profile=config.profile.name)
@@ -294,7 +254,7 @@ def _chirp_frf(config: RigConfig, kp: float, freqs_hz: Sequence[float] | None,
     ph = np.degrees(np.unwrap(np.angle(hi)))
     return FrfResult(freqs, np.abs(hi), ph, np.full(freqs.size, np.nan), -np.radians(ph) / (2 * np.pi * freqs),
                      float(kp), float(rate_hz), float(amplitude_m),
-                     overall_delay_xcorr_s=xcorr_delay_s(r, y, rate_hz), profile=config.profile.name,
+                     overall_delay_xcorr_s=tracking_delay_s(y, r, 1.0 / rate_hz, max_delay_s=0.1)[0], profile=config.profile.name,
                      notes=(f"linear chirp {f0:g}-{f1:g} Hz over {duration:g} s, Welch H1 estimate",))
 
 

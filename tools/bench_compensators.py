@@ -3,7 +3,7 @@
 
 Usage:  .venv/bin/python tools/bench_compensators.py [--seeds 0 1 2] [--noise-um 5] [--no-timing]
 
-Plant: 12 ms first-order lag + 2 ms delay at 1 kHz (controller.compensation.toy); target: 1.5 Hz
+Plant: 12 ms first-order lag + 2 ms delay at 1 kHz (tests.kits.toy); target: 1.5 Hz
 SDOF response to synthetic band-limited ground motion, 20 mm peak, 20 s. J2 and delay are computed
 on the true plant displacement over the second half (steady state) and over the whole run.
 Timing: perf_counter_ns around each step() call, 20 000 calls, median / p99 / max.
@@ -11,13 +11,17 @@ Timing: perf_counter_ns around each step() call, 20 000 calls, median / p99 / ma
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from controller.compensation import REGISTRY, create
-from controller.compensation.toy import (ToyActuator, earthquake_like_target, j2_percent, simulate,
-                                         tracking_delay_s)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.kits from a checkout
+
+from controller.compensation import REGISTRY, create  # noqa: E402
+from controller.reports.metrics import nrms_error_pct as j2_percent, tracking_delay_s  # noqa: E402
+from tests.kits.toy import ToyActuator, earthquake_like_target, simulate  # noqa: E402
 
 CASES = [("none", {}), ("osi", {}), ("osi", {"n_u": 3}), ("polynomial", {"order": 1}),
          ("polynomial", {"order": 3}), ("inverse", {}), ("adaptive_inverse", {}), ("ats", {}),
@@ -46,7 +50,7 @@ def main(argv=None) -> int:
             comp = create(name, dt, params)
             _, pos = simulate(comp, x_t, ToyActuator(dt, noise_m=noise, seed=seed + 100))
             j2s.append(j2_percent(pos[half], x_t[half]))
-            dels.append(tracking_delay_s(pos[half], x_t[half], dt) * 1e3)
+            dels.append(tracking_delay_s(pos[half], x_t[half], dt)[0] * 1e3)
             j2a.append(j2_percent(pos, x_t))
         label = name + ("" if not params else " " + ",".join(f"{k}={v}" for k, v in params.items()))
         print(f"{label:28s} {min(j2s):6.2f} – {max(j2s):6.2f}   {min(dels):6.2f} – {max(dels):6.2f}"

@@ -17,25 +17,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.fft
+
+from rths_common.delay import sample_pair as _pair, samples as _vec, tracking_delay_s
 
 __all__ = ["tracking_delay_s", "nrms_error_pct", "peak_error_pct", "loop_area",
            "j2_noise_floor_pct", "fei", "tracking_metrics", "rths_metrics"]
-
-
-def _vec(x, name: str) -> np.ndarray:
-    arr = np.asarray(x, dtype=float).reshape(-1)
-    if arr.size < 2:
-        raise ValueError(f"expected at least 2 samples of {name}, got {arr.size}")
-    return arr
-
-
-def _pair(a, b, names=("measured", "target")) -> tuple[np.ndarray, np.ndarray]:
-    a = _vec(a, names[0])
-    b = _vec(b, names[1])
-    if a.shape != b.shape:
-        raise ValueError(f"expected {names[0]} and {names[1]} of equal length, got {a.size} and {b.size}")
-    return a, b
 
 
 def _ratio_pct(num: float, den: float) -> float:
@@ -52,79 +38,6 @@ def peak_error_pct(measured, target) -> float:
     """``100·max|x_m − x_t| / max|x_t|`` (J3 form)."""
     m, t = _pair(measured, target)
     return _ratio_pct(float(np.max(np.abs(m - t))), float(np.max(np.abs(t))))
-
-
-def _lagged_correlation(m: np.ndarray, t: np.ndarray, max_lag: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pearson correlation of the overlapping parts of m shifted by j against t, j = −L..L.
-
-    For j ≥ 0 it is ``corr(m[j:], t[:N−j])`` (the benchmark's J1 correlation); for j < 0
-    ``corr(m[:N+j], t[−j:])``. Sums of products come from one FFT, sums and sums of squares of
-    each overlap from cumulative sums.
-    """
-    n = m.size
-    m = m - m.mean()
-    t = t - t.mean()
-    nfft = scipy.fft.next_fast_len(2 * n - 1)
-    xc = scipy.fft.irfft(scipy.fft.rfft(m, nfft) * np.conj(scipy.fft.rfft(t, nfft)), nfft)
-    lags = np.arange(-max_lag, max_lag + 1)
-    sab = xc[lags % nfft]  # Σ_k m[k+j] t[k]
-    cm = np.concatenate([[0.0], np.cumsum(m)])
-    cm2 = np.concatenate([[0.0], np.cumsum(m * m)])
-    ct = np.concatenate([[0.0], np.cumsum(t)])
-    ct2 = np.concatenate([[0.0], np.cumsum(t * t)])
-    pos = lags >= 0
-    # overlap of m: [j, N) for j >= 0, [0, N+j) for j < 0 ; of t: [0, N−j) or [−j, N)
-    m_lo = np.where(pos, lags, 0)
-    m_hi = np.where(pos, n, n + lags)
-    t_lo = np.where(pos, 0, -lags)
-    t_hi = np.where(pos, n - lags, n)
-    length = (n - np.abs(lags)).astype(float)
-    sa = cm[m_hi] - cm[m_lo]
-    sa2 = cm2[m_hi] - cm2[m_lo]
-    sb = ct[t_hi] - ct[t_lo]
-    sb2 = ct2[t_hi] - ct2[t_lo]
-    cov = sab - sa * sb / length
-    var = np.clip(sa2 - sa * sa / length, 0, None) * np.clip(sb2 - sb * sb / length, 0, None)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rho = np.where(var > 0, cov / np.sqrt(var), np.nan)
-    return lags, rho
-
-
-def tracking_delay_s(measured, target, dt_s: float, *, max_delay_s: float = 0.2) -> tuple[float, bool]:
-    """Delay of ``measured`` behind ``target`` from the peak of their correlation (J1, in s).
-
-    Parameters
-    ----------
-    max_delay_s:
-        Search range ±max_delay_s (clipped to half the record).
-
-    Returns
-    -------
-    delay_s, at_limit:
-        The delay (positive: measured lags), and whether the peak sits at the edge of the search
-        range (then the delay is only a bound).
-
-    Notes
-    -----
-    ``ρ(j) = corr(x_m[j:], x_t[:N−j])`` as in the benchmark's ``F4_evaluation.m``, at every integer
-    lag; the peak ``j*`` is refined by a parabola through ``ρ(j*−1), ρ(j*), ρ(j*+1)``:
-    ``δ = ½ (ρ₋ − ρ₊)/(ρ₋ − 2ρ₀ + ρ₊)``, delay = ``(j* + δ)·dt``.
-    """
-    m, t = _pair(measured, target)
-    if not (math.isfinite(dt_s) and dt_s > 0):
-        raise ValueError(f"expected dt_s > 0, got {dt_s!r}")
-    max_lag = int(min(round(max_delay_s / dt_s), (m.size - 1) // 2))
-    max_lag = max(max_lag, 1)
-    lags, rho = _lagged_correlation(m, t, max_lag)
-    if not np.any(np.isfinite(rho)):
-        return math.nan, False
-    i = int(np.nanargmax(rho))
-    if i == 0 or i == lags.size - 1:
-        return float(lags[i] * dt_s), True
-    r_m, r_0, r_p = rho[i - 1], rho[i], rho[i + 1]
-    den = r_m - 2 * r_0 + r_p
-    delta = 0.5 * (r_m - r_p) / den if den < 0 else 0.0
-    return float((lags[i] + delta) * dt_s), False
 
 
 def loop_area(measured, target, dt_s: float) -> dict:

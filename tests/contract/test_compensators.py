@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from controller.compensation import REGISTRY, Compensator, create, describe, help_text
-from controller.compensation.toy import ToyActuator, earthquake_like_target, simulate
+from tests.kits.toy import ToyActuator, earthquake_like_target, simulate
 from rths_common.errors import ConfigError
 
 DT_S = 1e-3

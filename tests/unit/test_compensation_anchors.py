@@ -20,8 +20,8 @@ from controller.compensation import create, fit_three_pole_model, three_pole_frf
 from controller.compensation._discrete import SosFilter, backward_difference_weights
 from controller.compensation.model_based import ModelBasedFeedforward
 from controller.compensation.polynomial import lagrange_extrapolation_coefficients
-from controller.compensation.toy import (ToyActuator, earthquake_like_target, j2_percent, simulate,
-                                         tracking_delay_s)
+from controller.reports.metrics import nrms_error_pct as j2_percent, tracking_delay_s
+from tests.kits.toy import ToyActuator, earthquake_like_target, simulate
 from rths_common.errors import ConfigError
 
 DT_S = 1e-3
@@ -38,7 +38,7 @@ def _run(name, params, x_t, noise_m=5e-6):
     comp = create(name, DT_S, params)
     _, pos = simulate(comp, x_t, ToyActuator(DT_S, noise_m=noise_m, seed=3))
     return comp, j2_percent(pos[STEADY], x_t[STEADY]), tracking_delay_s(pos[STEADY], x_t[STEADY],
-                                                                        DT_S)
+                                                                        DT_S)[0]
 
 
 # ------------------------------------------------------------------ polynomial (Horiuchi)
@@ -178,7 +178,7 @@ def test_model_based_with_a_fitted_model_tracks(x_t):
     comp = ModelBasedFeedforward.from_model(DT_S, model)
     _, pos = simulate(comp, x_t, ToyActuator(DT_S, noise_m=5e-6, seed=3))
     assert j2_percent(pos[STEADY], x_t[STEADY]) < 1.0
-    assert abs(tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)) < 0.5e-3
+    assert abs(tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)[0]) < 0.5e-3
 
 
 def test_model_based_default_is_a_14_5_ms_placeholder():

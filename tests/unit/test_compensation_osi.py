@@ -1,6 +1,6 @@
 """OSI (seed method) on the toy actuator: convergence, robustness, safeguards, plant change.
 
-Plant (controller.compensation.toy.ToyActuator): first-order lag 12 ms + 2 ms pure delay at 1 kHz.
+Plant (tests.kits.toy.ToyActuator): first-order lag 12 ms + 2 ms pure delay at 1 kHz.
 Its discrete transfer function (1−a) z⁻³ / (1 − a z⁻¹), a = exp(−1/12), has a low-frequency delay
 of 3 + a/(1−a) = 14.5 samples = 14.5 ms. Target: a 1.5 Hz, 5 % SDOF oscillator under synthetic
 band-limited ground motion, 20 mm peak, 20 s. For a narrow-band 1.5 Hz signal a pure lag τ gives
@@ -15,8 +15,8 @@ import pytest
 
 from controller.compensation import create
 from controller.compensation.osi import OnlineSystemIdentification
-from controller.compensation.toy import (ToyActuator, earthquake_like_target, j2_percent, simulate,
-                                         tracking_delay_s)
+from controller.reports.metrics import nrms_error_pct as j2_percent, tracking_delay_s
+from tests.kits.toy import ToyActuator, earthquake_like_target, simulate
 from rths_common.errors import ConfigError
 
 DT_S = 1e-3
@@ -40,7 +40,7 @@ def _run(name: str, params: dict, x_t: np.ndarray, noise_m: float = 0.0, seed: i
 def test_uncompensated_plant_lags_by_its_analytic_delay(targets):
     x_t = targets[0]
     _, _, pos = _run("none", {}, x_t)
-    delay = tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)
+    delay = tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)[0]
     # cross-correlation delay of a linear low-pass at 1.5 Hz is its low-frequency delay within
     # half a sample (higher-order phase terms are (ωτ)³-small: < 0.1 ms here)
     assert delay == pytest.approx(PLANT_DELAY_S, abs=0.5e-3)
@@ -57,7 +57,7 @@ def test_osi_converges_to_small_error_and_no_delay(targets, n_u, seed):
     comp, _, pos = _run("osi", {"k_lag": 16, "n_u": n_u, "lambda": 0.98}, x_t, noise_m=5e-6,
                         seed=seed)
     j2 = j2_percent(pos[STEADY], x_t[STEADY])
-    delay = tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)
+    delay = tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)[0]
     assert j2 <= 2.0
     assert abs(delay) <= 1e-3
     diag = comp.diagnostics()
@@ -153,7 +153,7 @@ def test_plant_change_reconverges(targets):
         # 6 ms of lag the change added: J2 ≈ 100·ω·6 ms = 5.7 %)
         assert j2_after < 0.4 * j2_none
         assert j2_steady < 3.0
-        assert abs(tracking_delay_s(pos[steady], x_t[steady], DT_S)) < 3e-3
+        assert abs(tracking_delay_s(pos[steady], x_t[steady], DT_S)[0]) < 3e-3
 
 
 def test_nan_measurement_keeps_output_finite_and_skips_identification(targets):
@@ -291,7 +291,7 @@ def test_short_update_interval_with_identification_delay_beats_k_at_the_lag(targ
     _, _, pos_k16 = _run("osi", {"k_lag": 16}, x_t, noise_m=5e-6, seed=seed)
     j2 = j2_percent(pos[STEADY], x_t[STEADY])
     assert j2 <= j2_percent(pos_k16[STEADY], x_t[STEADY])
-    assert abs(tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)) <= 1e-3
+    assert abs(tracking_delay_s(pos[STEADY], x_t[STEADY], DT_S)[0]) <= 1e-3
     diag = comp.diagnostics()
     assert diag["healthy"] == 1.0 and diag["fallbacks"] == 0.0
     assert diag["est_delay_s"] == pytest.approx(PLANT_DELAY_S, abs=1e-3)

@@ -8,7 +8,8 @@ import pytest
 from rths_common import tomlconfig
 from rig_sim.config import RigConfig, default_rig_config
 from rig_sim.offline import (closed_loop_frf, frf_rows, plot_frf, plot_step, run_p_loop, step_summary,
-                             valve_step, xcorr_delay_s)
+                             valve_step)
+from rths_common.delay import tracking_delay_s
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +70,7 @@ def test_bouc_wen_specimen_under_p_loop(cfg):
     target = 8e-3 * np.sin(2 * np.pi * 1.0 * t)  # 4 × the yield displacement
     y, u = run_p_loop(bw, 8.0, target)
     assert np.all(np.isfinite(y)) and np.max(np.abs(u)) <= 10.0
-    d = xcorr_delay_s(target[1000:], y[1000:], 1000.0)
+    d, _ = tracking_delay_s(y[1000:], target[1000:], 1e-3)
     # a yielding specimen takes less load pressure than the elastic one: lag stays near 1/K_vel
     assert 12e-3 < d < 16e-3
     assert np.std(y[1000:] - np.interp(t[1000:] - d, t, target)) < 0.02 * 8e-3

@@ -10,7 +10,7 @@ import pytest
 from rths_common import tomlconfig
 from rths_common.errors import ConfigError
 from rig_sim.config import RigConfig, benchmark_rig_config, default_rig_config
-from rig_sim.offline import closed_loop_frf, plant_frf, run_p_loop, valve_step, xcorr_delay_s
+from rig_sim.offline import closed_loop_frf, plant_frf, run_p_loop, valve_step
 from rig_sim.plant import (BenchmarkPlant, HydraulicPlant, PlantSample, benchmark_frequency_response,
                            build_plant, perturbed_benchmark_params)
 
@@ -223,17 +223,6 @@ def test_default_rig_p_loop_lag_and_amplitude(cfg):
         assert 0.9 <= a <= 1.05, f"{f} Hz: amplitude ratio {a:.3f}"
     # for a sine the correlation delay and -phase/ω agree (same quantity, two estimators)
     assert np.allclose(r.delay_xcorr_s, r.delay_phase_s, atol=0.1e-3)
-
-
-def test_xcorr_delay_resolves_sub_sample_shift():
-    rate = 1000.0
-    t = np.arange(3000) / rate
-    x = np.sin(2 * np.pi * 1.3 * t) + 0.5 * np.sin(2 * np.pi * 3.1 * t)
-    tau = 0.01437
-    y = np.sin(2 * np.pi * 1.3 * (t - tau)) + 0.5 * np.sin(2 * np.pi * 3.1 * (t - tau))
-    # parabolic interpolation error on a smooth correlation peak: << 0.1 sample
-    assert xcorr_delay_s(x, y, rate) == pytest.approx(tau, abs=0.05e-3)
-    assert xcorr_delay_s(y, x, rate) == pytest.approx(-tau, abs=0.05e-3)
 
 
 def test_internal_step_is_converged(cfg):

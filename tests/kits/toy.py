@@ -1,7 +1,7 @@
 """A toy actuator and a synthetic target for validating compensators offline (no bus, no rig).
 
-Used by the unit and contract tests and by ``tools/bench_compensators.py``; not part of the control
-path. The plant is the one of DESIGN §6's feasibility check: a first-order lag (12 ms) followed by a
+Used by the unit and contract tests and by ``tools/bench_compensators.py``; not part of the programs
+(score runs with ``controller.reports.metrics``: ``nrms_error_pct`` is J2, ``tracking_delay_s`` J1). The plant is the one of DESIGN §6's feasibility check: a first-order lag (12 ms) followed by a
 pure delay (2 ms), at the control sub-step; the target is the displacement of a 1.5 Hz SDOF oscillator
 under a synthetic, band-limited, earthquake-like ground acceleration.
 """
@@ -102,32 +102,3 @@ def simulate(comp: _Stepper, target_m: np.ndarray, plant: ToyActuator,
         cmd[i] = u
         plant.advance(u)
     return cmd, pos
-
-
-def j2_percent(x_m: np.ndarray, x_t: np.ndarray) -> float:
-    """J2 = 100·σ(x_m − x_t)/σ(x_t) (Silva et al. 2020)."""
-    return float(100.0 * np.std(x_m - x_t) / np.std(x_t))
-
-
-def tracking_delay_s(x_m: np.ndarray, x_t: np.ndarray, dt_s: float, max_lag: int = 60) -> float:
-    """Delay of x_m behind x_t from the peak of their cross-correlation (sub-sample, parabolic).
-
-    Positive means x_m lags x_t; negative means it leads. Lags searched in ±max_lag samples (not
-    capped at 12 ms as the benchmark's J1 is).
-    """
-    n = x_t.size
-    lags = np.arange(-max_lag, max_lag + 1)
-    c = np.empty(lags.size)
-    for k, j in enumerate(lags):
-        if j >= 0:
-            a, b = x_m[j:], x_t[: n - j]
-        else:
-            a, b = x_m[: n + j], x_t[-j:]
-        c[k] = np.dot(a - a.mean(), b - b.mean()) / (np.std(a) * np.std(b) * a.size)
-    k = int(np.argmax(c))
-    frac = 0.0
-    if 0 < k < lags.size - 1:
-        den = c[k - 1] - 2.0 * c[k] + c[k + 1]
-        if den != 0.0:
-            frac = 0.5 * (c[k - 1] - c[k + 1]) / den
-    return float((lags[k] + frac) * dt_s)
