@@ -22,6 +22,7 @@ import argparse
 import sys
 import textwrap
 
+from controller.reports.numbers import fmt_number
 from rths_common import cliutil
 
 PROG = "rths"
@@ -156,10 +157,6 @@ def _progress_bar(cfg, args):
     return progress, bar.close
 
 
-def _num(value) -> str:
-    return f"{value:.2f}" if isinstance(value, float) else "n/a"
-
-
 def _print_summary(run_dir, metrics: dict) -> None:
     tr = metrics.get("tracking", {})
     tm = metrics.get("timing", {})
@@ -169,9 +166,9 @@ def _print_summary(run_dir, metrics: dict) -> None:
              if metrics.get("abort_reason") else ""))
     if tr:
         floor = tr.get("J2_noise_floor_pct")
-        print(f"tracking: J1 {_num(tr.get('J1_ms'))} ms  J2 {_num(tr.get('J2_pct'))} %"
-              + (f" (noise floor {_num(floor)} %)" if floor is not None else "")
-              + f"  J3 {_num(tr.get('J3_pct'))} %")
+        print(f"tracking: J1 {fmt_number(tr.get('J1_ms'))} ms  J2 {fmt_number(tr.get('J2_pct'))} %"
+              + (f" (noise floor {fmt_number(floor)} %)" if floor is not None else "")
+              + f"  J3 {fmt_number(tr.get('J3_pct'))} %")
     if "rths" in metrics:
         r = metrics["rths"]
         print("hybrid: " + "  ".join(f"{k} {v:.2f}" for k, v in r.items()

@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from controller.reports.numbers import percentiles  # noqa: E402
 from rths_common.link import hub  # noqa: E402
 
 ECHO = """
@@ -46,8 +47,7 @@ bus.shutdown()
 
 
 def pct(v: list[float] | np.ndarray) -> str:
-    a = np.asarray(v)
-    return " | ".join(f"{np.percentile(a, q):.0f}" for q in (50, 90, 99)) + f" | {a.max():.0f}"
+    return " | ".join(f"{q:.0f}" for q in percentiles(v, ("p50", "p90", "p99", "max")).values())
 
 
 def loadavg() -> str:

@@ -31,6 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from controller.reports.numbers import fmt_number as fmt
+
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 
@@ -115,10 +117,6 @@ def run_readme(out: Path) -> dict:
         return {"error": f"no run folder (exit {proc.returncode}): "
                          f"{(out / 'rths.log').read_text(errors='replace')[-600:]}", "wall_s": wall}
     return {"wall_s": wall, "cases": [dict(label="sine 1 Hz", **timing(metrics[0].parent))]}
-
-
-def fmt(v, spec=".2f") -> str:
-    return "—" if v is None else format(v, spec)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -153,20 +153,14 @@ def run_benchmark(*, compensators: Sequence[str] | None = None, perturbed: int =
                        "run_dir": str(run_dir) if tmp is None else None}
                 row.update({k: rths.get(k) for k in J_KEYS})
                 rows.append(row)
-                say(f"    {row['final_state']}: J1 {_f(row['J1_ms'])} ms, J2 {_f(row['J2_pct'])} % "
-                    f"(floor {_f(row['J2_noise_floor_pct'])} %), J4 {_f(row['J4_pct'])} %  [{wall:.1f} s]")
+                say(f"    {row['final_state']}: J1 {fmt_number(row['J1_ms'])} ms, J2 {fmt_number(row['J2_pct'])} % "
+                    f"(floor {fmt_number(row['J2_noise_floor_pct'])} %), J4 {fmt_number(row['J4_pct'])} %  [{wall:.1f} s]")
     finally:
         if tmp is not None:
             tmp.cleanup()
     return {"problem": "vRTHS benchmark (Silva et al. 2020), case 1", "record": record or "elcentro",
             "scale": scale, "rate_hz": base_cfg.test.rate_hz, "plants": [p for p, _ in plants],
             "compensators": names, "params": params, "rows": rows, "wall_time_s": time.monotonic() - t0}
-
-
-def _f(v: Any, spec: str = ".2f") -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "–"
-    return format(v, spec) if isinstance(v, (int, float)) else str(v)
 
 
 def benchmark_markdown(result: dict[str, Any]) -> str:
@@ -182,8 +176,8 @@ def benchmark_markdown(result: dict[str, Any]) -> str:
         if state != "DONE":
             frac = r.get("completed_fraction")
             state = f"ABORT ({r['abort_reason']}" + (f", {100 * frac:.0f} %)" if frac is not None else ")")
-        cells = [r["plant"], r["compensator"], state, _f(r["J1_ms"]), _f(r["J2_pct"]),
-                 _f(r["J2_noise_floor_pct"])] + [_f(r[k]) for k in J_KEYS[2:]]
+        cells = [r["plant"], r["compensator"], state, fmt_number(r["J1_ms"]), fmt_number(r["J2_pct"]),
+                 fmt_number(r["J2_noise_floor_pct"])] + [fmt_number(r[k]) for k in J_KEYS[2:]]
         lines.append("| " + " | ".join(cells) + " |")
     if len(result["plants"]) > 1:
         lines += ["", "Over all plants (nominal + perturbed): J2 and J4 mean / worst, runs that reached DONE",

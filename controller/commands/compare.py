@@ -45,6 +45,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from controller.reports.numbers import fmt_number, percentiles
 from rths_common.errors import ConfigError, RthsError
 from rths_common.tomlconfig import from_mapping, load_toml, param, set_dotted
 
@@ -225,10 +226,7 @@ def replay_step_time_us(name: str, params: Mapping[str, Any], dt_s: float, targe
         step(float(target_m[i]), float(measured_m[i]))
         out[i] = clock() - t0
     out *= 1e-3
-    if n == 0:
-        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
-    p50, p99 = np.percentile(out, (50, 99))
-    return {"p50": float(p50), "p99": float(p99), "max": float(out.max())}
+    return percentiles(out)
 
 
 def _target_weighted_delay_s(bands: list[dict[str, float]], target_m: np.ndarray, dt_s: float) -> float:
@@ -545,7 +543,7 @@ def run_compare(scenario: Scenario, *, specs: Sequence[CompensatorSpec] | None =
             finally:
                 close()
             row = _row(s, seed, run_dir, metrics, params, scenario, noise, dt)
-            say(f"    {row['final_state']}: J1 {_f(row['J1_ms'])} ms, J2 {_f(row['J2_pct'])} %")
+            say(f"    {row['final_state']}: J1 {fmt_number(row['J1_ms'])} ms, J2 {fmt_number(row['J2_pct'])} %")
             per_seed.append(row)
         if per_seed:
             rows.append(_aggregate(per_seed))
@@ -602,10 +600,6 @@ def _plots(rows: list[dict[str, Any]], out: Path, scenario: Scenario, dt_s: floa
                                  labels=labels, noise_rms_m=scenario.rig_noise_rms_m(), title=title)]
 
 
-def _f(v: Any, spec: str = ".2f") -> str:
-    return format(v, spec) if isinstance(v, (int, float)) and v is not None and math.isfinite(v) else "–"
-
-
 def compare_markdown(result: Mapping[str, Any]) -> str:
     """The comparison table (markdown): one line per compensator, seeds aggregated (mean; J2 range)."""
     rows = result["rows"]
@@ -619,16 +613,16 @@ def compare_markdown(result: Mapping[str, Any]) -> str:
     head += ["fallbacks", "loop compute p50 µs", "step() p50 / p99 µs", "state"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r["compensator"], _f(r.get("J1_ms")), _f(r.get("J2_pct")),
-                 f"{_f(r.get('J2_pct_min'))}–{_f(r.get('J2_pct_max'))}", _f(r.get("J3_pct")),
-                 _f(r.get("loop_area"), ".4f")]
+        cells = [r["compensator"], fmt_number(r.get("J1_ms")), fmt_number(r.get("J2_pct")),
+                 f"{fmt_number(r.get('J2_pct_min'))}–{fmt_number(r.get('J2_pct_max'))}", fmt_number(r.get("J3_pct")),
+                 fmt_number(r.get("loop_area"), ".4f")]
         if event:
-            cells += [_f(r.get("J2_after_event_pct")), _f(r.get("J2_steady_after_event_pct"))]
+            cells += [fmt_number(r.get("J2_after_event_pct")), fmt_number(r.get("J2_steady_after_event_pct"))]
         if steady:
-            cells += [_f(r.get("J2_steady_pct"))]
-        cells += [_f(r.get("fallbacks"), ".1f") if r.get("fallbacks") is not None else "–",
-                  _f(r.get("loop_compute_us_p50"), ".0f"),
-                  f"{_f(r.get('step_us_p50'), '.1f')} / {_f(r.get('step_us_p99'), '.1f')}",
+            cells += [fmt_number(r.get("J2_steady_pct"))]
+        cells += [fmt_number(r.get("fallbacks"), ".1f"),
+                  fmt_number(r.get("loop_compute_us_p50"), ".0f"),
+                  f"{fmt_number(r.get('step_us_p50'), '.1f')} / {fmt_number(r.get('step_us_p99'), '.1f')}",
                   "DONE" if r.get("all_done") else "ABORT"]
         lines.append("| " + " | ".join(cells) + " |")
     floor = [r.get("J2_noise_floor_pct") for r in rows if r.get("J2_noise_floor_pct") is not None]

@@ -27,6 +27,7 @@ import numpy as np
 from rths_common import jit
 from controller.commands import machine as mc
 from controller.commands import machine_verdict as mv
+from controller.reports.numbers import percentiles
 from rths_common.errors import ConfigError
 from controller.runtime.timing import DeadlineClock
 from rths_common.realtime import enter_realtime, leave_realtime, not_requested
@@ -39,9 +40,7 @@ FEEDBACK_POOL = 1024    # pre-encoded feedback frames, reused in turn (a multipl
 
 
 def _pct(values_ns: np.ndarray) -> dict[str, float]:
-    us = values_ns.astype(float) * 1e-3
-    p50, p99 = np.percentile(us, (50, 99))
-    return {"p50": float(p50), "p99": float(p99), "max": float(us.max())}
+    return percentiles(values_ns.astype(float) * 1e-3)
 
 
 def _longest_run(mask: np.ndarray) -> int:

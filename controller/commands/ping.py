@@ -13,6 +13,7 @@ from typing import Any
 import can
 import numpy as np
 
+from controller.reports.numbers import percentiles
 from rths_common.errors import LinkTimeoutError
 from rths_common.link.codec import COUNTER_MODULO, Link
 from controller.runtime.timing import DeadlineClock
@@ -30,13 +31,9 @@ class PingResult:
     interrupted: bool = False
 
     def as_dict(self, bus: str) -> dict[str, Any]:
-        rtt = self.rtt_us
-        pct = (lambda q: float(np.percentile(rtt, q))) if rtt.size else (lambda q: float("nan"))
         return {
             "bus": bus, "sent": self.sent, "received": self.received, "lost": self.lost,
-            "rtt_us": {"p50": pct(50), "p90": pct(90), "p99": pct(99),
-                       "max": float(rtt.max()) if rtt.size else float("nan"),
-                       "mean": float(rtt.mean()) if rtt.size else float("nan")},
+            "rtt_us": percentiles(self.rtt_us, ("p50", "p90", "p99", "max", "mean")),
             "errors": self.link.stats.errors, "lost_frames_by_counter": self.link.stats.lost_frames,
             "late_sends": self.late_sends, "duration_s": self.duration_s,
             "interrupted": self.interrupted,

@@ -30,6 +30,8 @@ from matplotlib.figure import Figure  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from controller.reports.numbers import percentiles  # noqa: E402
+
 __all__ = ["DPI", "target_vs_measured", "tracking_error", "timing_histograms", "phase_plane",
            "actuator_response", "compensator_diagnostics", "control_signals", "floors_time",
            "floors_fft", "coupling_force"]
@@ -263,7 +265,7 @@ def _hist(ax, values: np.ndarray, name: str, color: str, lines: Mapping[str, flo
     ax.stairs(counts, edges, fill=True, color=color, alpha=0.8)  # stairs: one patch, not 100 bars
     ax.set_yscale("log")
     ax.set_ylim(0.7, None)
-    qs = {"p50": np.percentile(v, 50), "p99": np.percentile(v, 99), "max": float(v.max())}
+    qs = percentiles(v)
     qs.update(lines or {})
     styles = {"p50": ("k", ":"), "p99": ("tab:red", "--"), "p999": ("tab:purple", "-."),
               "max": ("0.4", "-")}

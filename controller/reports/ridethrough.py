@@ -24,6 +24,8 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from controller.reports.numbers import fmt_number
+
 __all__ = ["stall_metrics", "describe_stall"]
 
 BEFORE_S = 0.5
@@ -132,7 +134,7 @@ def stall_metrics(tel: np.ndarray, events: Iterable[Mapping[str, Any]], dt_s: fl
 def describe_stall(d: Mapping[str, Any]) -> str:
     """One sentence for the report: what this stall did to the test."""
     def mm(v: float | None) -> str:
-        return "n/a" if v is None or not math.isfinite(v) else f"{v * 1e3:.3f} mm"
+        return fmt_number(None if v is None else v * 1e3, ".3f") + " mm"
 
     rec = d.get("recovery_s")
     if rec == 0.0:
