@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controller.runtime.safety import machine_caused_abort
 from rths_common.errors import RthsError
 
 __all__ = ["DEMO_CASES", "DemoCase", "run_demo", "scenario_path", "scenario_names", "format_summary"]
@@ -33,9 +34,8 @@ RIG_READY_TIMEOUT_S = 30.0
 # defaults of their test file and rig file.
 DEMO_SAFETY = {"safety.feedback_timeout_cycles": 100, "safety.feedback_timeout_s": 0.25}
 DEMO_RIG_WATCHDOG_S = 0.2
-# Aborts that say nothing about the test itself (the machine stalled the processes); the demo runs
-# such a case once more if its time budget allows, and says so. Instability aborts are never retried.
-INFRASTRUCTURE_ABORTS = frozenset(("feedback_timeout", "rig_fault", "overrun_streak", "rig_not_ready"))
+# A case aborted by the machine (controller.runtime.safety.machine_caused_abort) runs once more if the
+# time budget allows, and says so. Instability aborts are never retried.
 DEMO_BUDGET_S = 170.0
 RIG_STOP_TIMEOUT_S = 15.0
 HEADLINE_KEYS = ("J1_ms", "J2_pct", "J3_pct", "J4_pct", "J5_pct", "J6_pct", "J7_pct", "J8_pct", "J9_pct")
@@ -158,21 +158,13 @@ def _case_summary(case: DemoCase, run_dir: Path, metrics: dict[str, Any]) -> dic
         "label": case.label, "scenario": case.scenario, "compensator": metrics.get("compensator"),
         "run_dir": str(run_dir), "final_state": metrics.get("final_state"),
         "abort_reason": metrics.get("abort_reason"), "abort_detail": metrics.get("abort_detail"),
+        "rig_first_fault": metrics.get("rig_first_fault"),
         "completed_fraction": rths.get("completed_fraction"),
         "J": {k: rths.get(k) for k in HEADLINE_KEYS},
         "J2_noise_floor_pct": rths.get("J2_noise_floor_pct", tr.get("J2_noise_floor_pct")),
         "loop_area": rths.get("loop_area"),
         "period_error_p99_us": ((metrics.get("timing") or {}).get("period_error_us") or {}).get("p99"),
     }
-
-
-def _machine_abort(summary: dict[str, Any]) -> bool:
-    """An abort caused by the machine (stalls), not by the test (instability, limits)."""
-    reason = summary.get("abort_reason")
-    if reason == "rig_fault":  # the rig's limits are test outcomes; its watchdog is a stall
-        detail = str(summary.get("abort_detail") or "")
-        return "WATCHDOG" in detail or "LOCKSTEP_TIMEOUT" in detail
-    return reason in INFRASTRUCTURE_ABORTS
 
 
 def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realtime_privileges: bool = True,
@@ -272,7 +264,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
                                         if state != "DONE" else ""))
             took = time.monotonic() - t_case
             left = DEMO_BUDGET_S - (time.monotonic() - t0) - took * (len(configs) - i)
-            if (state != "DONE" and _machine_abort(summary) and attempt == 1
+            if (state != "DONE" and machine_caused_abort(summary) and attempt == 1
                     and left > took and not (stop is not None and stop.is_set())):
                 note = (f"{case.label}: attempt 1 aborted by the machine, not the test "
                         f"({summary['abort_reason']}: {summary['abort_detail']}); ran it again")

@@ -12,15 +12,32 @@ them are not.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
-from controller.config.testdef import SafetySection
+if TYPE_CHECKING:  # an annotation only: the classifier below is imported by light modules (demo)
+    from controller.config.testdef import SafetySection
 
 IDLE, ARMED, RAMP_IN, RUNNING, RAMP_OUT, DONE, ABORT = (
     "IDLE", "ARMED", "RAMP_IN", "RUNNING", "RAMP_OUT", "DONE", "ABORT")
 STATES = (IDLE, ARMED, RAMP_IN, RUNNING, RAMP_OUT, DONE, ABORT)
 STATE_CODE = {s: i for i, s in enumerate(STATES)}
 INDICATE, STOP = "indicate", "stop"
+# Aborts that say nothing about the test itself: the machine stalled a process (no feedback in time, a
+# run of missed deadlines, a rig that did not answer at start), or the rig's watchdog saw the commands
+# stop. The rig's limits (stroke, force, supply) are test outcomes, and so is every instability abort.
+MACHINE_ABORT_REASONS = frozenset(("feedback_timeout", "overrun_streak", "rig_not_ready"))
+MACHINE_RIG_FAULTS = frozenset(("WATCHDOG", "LOCKSTEP_TIMEOUT"))
+
+
+def machine_caused_abort(run: Mapping[str, Any]) -> bool:
+    """Whether a run (``metrics.json``'s ``abort_reason`` and ``rig_first_fault``) was aborted by the
+    machine rather than by the test: the one classifier behind every "run it again" decision."""
+    reason = run.get("abort_reason")
+    if reason == "rig_fault":
+        return run.get("rig_first_fault") in MACHINE_RIG_FAULTS
+    return reason in MACHINE_ABORT_REASONS
 
 
 @dataclass
