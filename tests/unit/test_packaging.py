@@ -11,13 +11,19 @@ import pytest
 
 from tests.conftest import REPO
 
+# The one purity check (STYLE: pure numerical cores, thin I/O shells): every file of these folders and
+# these files imports no CAN, clock, logging, file, process or plotting module and calls no print,
+# open or exit.
 PURE_CORES = [
     "controller/control", "controller/compensation", "controller/substructure", "rig_sim/components",
-    "controller/reports/metrics.py", "controller/runtime/safety.py", "rig_sim/plant.py",
+    "controller/reports/metrics.py", "controller/reports/numbers.py", "controller/runtime/safety.py",
+    "rig_sim/plant.py", "rths_common/delay.py",
 ]
 # modules inside core folders that are allowed I/O (file readers, plots)
 IO_ALLOWED = {"controller/substructure/ground_motions.py", "controller/substructure/plots.py"}
-FORBIDDEN = {"can", "cantools", "time", "logging", "socket", "subprocess", "matplotlib", "tqdm"}
+FORBIDDEN = {"can", "cantools", "time", "logging", "os", "sys", "io", "pathlib", "socket", "threading",
+             "subprocess", "builtins", "matplotlib", "tqdm"}
+FORBIDDEN_CALLS = {"print", "open", "exit", "input"}
 
 
 def _imports(path: Path) -> set[str]:
@@ -29,6 +35,16 @@ def _imports(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module.split(".")[0])
     return names
+
+
+def _calls(path: Path) -> set[str]:
+    """Names called as plain functions or as attributes (``print(…)``, ``sys.exit(…)``)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call):
+            f = node.func
+            out.add(f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else "")
+    return out
 
 
 def _files(entry: str) -> list[Path]:
@@ -44,9 +60,8 @@ def test_numerical_cores_do_no_io(entry):
             continue
         bad = _imports(f) & FORBIDDEN
         assert not bad, f"{rel} imports {sorted(bad)}: numerical cores do arithmetic only"
-        text = f.read_text()
-        assert not re.search(r"^\s*print\(", text, re.M), f"{rel} prints"
-        assert "sys.exit" not in text, f"{rel} exits"
+        called = _calls(f) & FORBIDDEN_CALLS
+        assert not called, f"{rel} calls {sorted(called)}: numerical cores do arithmetic only"
 
 
 # Imports point one way (STYLE: a bench device's simulator must not need the controller, and the

@@ -1,7 +1,6 @@
 """Component models of the rig simulator against their own equations (closed forms)."""
 from __future__ import annotations
 
-import ast
 import math
 from pathlib import Path
 
@@ -19,22 +18,6 @@ from rig_sim.components.ui_converter import UIConverter, UIConverterParams
 
 DT = 1.0e-4
 COMPONENTS = Path(__file__).resolve().parents[2] / "rig_sim" / "components"
-
-
-def test_components_are_pure_cores():
-    forbidden = {"can", "cantools", "time", "logging", "os", "io", "pathlib", "socket", "threading"}
-    for path in COMPONENTS.glob("*.py"):
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                names = [a.name.split(".")[0] for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                names = [(node.module or "").split(".")[0]]
-            elif isinstance(node, ast.Call) and getattr(node.func, "id", None) in ("print", "open"):
-                pytest.fail(f"{path.name}: calls {node.func.id}")
-            else:
-                continue
-            assert not forbidden.intersection(names), f"{path.name} imports {names}"
 
 
 # -- U/I converter ---------------------------------------------------------------------------------
