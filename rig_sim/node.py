@@ -46,6 +46,7 @@ import can
 
 from rths_common.errors import ConfigError
 from rths_common.link import codec
+from rths_common.link.values import CommandMode, ControlRequest, Fault, RigState
 from rths_common.link.wire import frame_bits
 from rig_sim.faults import FaultPlan
 from rig_sim.gaps import GapHandling
@@ -54,15 +55,17 @@ from rig_sim.states import (ARMED, F_COMMAND_E2E, F_FORCE, F_INTERNAL, F_LOCKSTE
 
 log = logging.getLogger(__name__)
 
-STATE_NAMES = {OFF: "OFF", ARMED: "ARMED", RUNNING: "RUNNING", FAULT: "FAULT"}
-REQ_NONE, REQ_ARM, REQ_RUN, REQ_HOLD, REQ_STOP, REQ_RESET = range(6)
+STATE_NAMES = {int(s): s.name for s in RigState}
+REQ_NONE, REQ_ARM, REQ_RUN, REQ_HOLD, REQ_STOP, REQ_RESET = (
+    int(r) for r in (ControlRequest.NONE, ControlRequest.ARM, ControlRequest.RUN, ControlRequest.HOLD,
+                     ControlRequest.STOP, ControlRequest.RESET_FAULTS))
+MODE_ACTIVE = int(CommandMode.ACTIVE)
 FAULTS = {  # first_fault code -> status bit signal
     F_WATCHDOG: "fault_watchdog", F_STROKE: "fault_stroke", F_FORCE: "fault_force", F_SUPPLY: "fault_supply",
     F_COMMAND_E2E: "fault_command_e2e", F_SENSOR: "fault_sensor", F_STOP: "fault_stop_request",
     F_INTERNAL: "fault_internal", F_LOCKSTEP: "fault_watchdog",
 }
-FAULT_NAMES = {0: "NONE", 1: "WATCHDOG", 2: "STROKE_LIMIT", 3: "FORCE_LIMIT", 4: "SUPPLY_LOSS",
-               5: "COMMAND_E2E", 6: "SENSOR", 7: "STOP_REQUEST", 8: "INTERNAL", 9: "LOCKSTEP_TIMEOUT"}
+FAULT_NAMES = {int(f): f.name for f in Fault}
 BAD_COMMAND_CLASSES = frozenset((codec.CRC_ERROR, codec.WRONG_LENGTH, codec.OUT_OF_RANGE,
                                  codec.COUNTER_REPEAT))
 _STATUS_BITS = tuple(sorted(set(FAULTS.values())))
@@ -467,7 +470,7 @@ class RigNode(GapHandling):
             self._send_hydraulics()
         if self._lockstep and self._cmd_count % self._status_every == 0:
             self._status_dirty = True
-        active = int(values["command_mode"]) == 1
+        active = int(values["command_mode"]) == MODE_ACTIVE
         self.valve_v = float(values["valve_cmd_v"]) if active and self.state == RUNNING else 0.0
 
     def _control(self, request: int, now_ns: int) -> None:

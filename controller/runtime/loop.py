@@ -30,17 +30,21 @@ from controller.compensation import create as create_compensator
 from controller.control.law import DIAGNOSTIC_KEYS as LAW_DIAGNOSTIC_KEYS, DisplacementLaw
 from controller.runtime.faultinject import CycleInjector, faults_from_tables
 from rths_common.link import codec
+from rths_common.link.values import ControlRequest, Fault, RigState
 from controller.runtime.telemetry import RunFolder
 from controller.config.testdef import TestConfig
 from controller.runtime.timing import DeadlineClock
 
 log = logging.getLogger(__name__)
 
-RIG_OFF, RIG_ARMED, RIG_RUNNING, RIG_FAULT = 0, 1, 2, 3
-RIG_STATE_NAMES = {0: "OFF", 1: "ARMED", 2: "RUNNING", 3: "FAULT", -1: "UNKNOWN"}
-REQ_ARM, REQ_RUN, REQ_HOLD, REQ_STOP, REQ_RESET = 1, 2, 3, 4, 5
-FAULT_NAMES = {1: "WATCHDOG", 2: "STROKE_LIMIT", 3: "FORCE_LIMIT", 4: "SUPPLY_LOSS", 5: "COMMAND_E2E",
-               6: "SENSOR", 7: "STOP_REQUEST", 8: "INTERNAL", 9: "LOCKSTEP_TIMEOUT"}
+# The protocol's values as plain ints (the cycle compares them), from the DBC's value tables.
+RIG_OFF, RIG_ARMED, RIG_RUNNING, RIG_FAULT = (
+    int(s) for s in (RigState.OFF, RigState.ARMED, RigState.RUNNING, RigState.FAULT))
+RIG_STATE_NAMES = {**{int(s): s.name for s in RigState}, -1: "UNKNOWN"}
+REQ_ARM, REQ_RUN, REQ_HOLD, REQ_STOP, REQ_RESET = (
+    int(r) for r in (ControlRequest.ARM, ControlRequest.RUN, ControlRequest.HOLD, ControlRequest.STOP,
+                     ControlRequest.RESET_FAULTS))
+FAULT_NAMES = {int(f): f.name for f in Fault if f != Fault.NONE}  # no fault: None in the results
 BAD_FEEDBACK = frozenset((codec.CRC_ERROR, codec.COUNTER_REPEAT, codec.WRONG_LENGTH, codec.OUT_OF_RANGE))
 # Lockstep wait for the reply to a null command (idle, arming, release after the end or an abort).
 # Short: a rig that is not there yet, or is gone, must not hold up the next heartbeat (the test's own

@@ -136,3 +136,31 @@ def test_readme_protocol_table_matches_dbc(db):
     assert protocol_table(db) in readme, (
         "README protocol table is out of date: regenerate with `python tools/protocol_table.py`")
     assert re.search(r"## Protocol", readme)
+
+
+def test_the_protocol_enums_are_the_dbc_value_tables():
+    """The enums both programs use equal the DBC's VAL_ tables as a second parser reads them, and the
+    plain-int constants of the controller's loop and the rig node are those enums' values."""
+    canmatrix_formats = pytest.importorskip("canmatrix.formats")
+    from controller.runtime import loop
+    from rig_sim import node, states
+    from rths_common.link import values
+
+    cm = canmatrix_formats.loadp_flat(str(default_dbc_path()))
+    frames = {f.name: f for f in cm.frames}
+    for name, (message, signal) in values.VALUE_TABLES.items():
+        table = next(s for s in frames[message].signals if s.name == signal).values
+        enum = getattr(values, name)
+        assert {int(k): str(v) for k, v in table.items()} == {m.value: m.name for m in enum}, name
+    rs, fl, req = values.RigState, values.Fault, values.ControlRequest
+    assert (loop.RIG_OFF, loop.RIG_ARMED, loop.RIG_RUNNING, loop.RIG_FAULT) == (rs.OFF, rs.ARMED, rs.RUNNING, rs.FAULT)
+    assert (states.OFF, states.ARMED, states.RUNNING, states.FAULT) == (rs.OFF, rs.ARMED, rs.RUNNING, rs.FAULT)
+    assert (loop.REQ_ARM, loop.REQ_RUN, loop.REQ_HOLD, loop.REQ_STOP, loop.REQ_RESET) == \
+        (node.REQ_ARM, node.REQ_RUN, node.REQ_HOLD, node.REQ_STOP, node.REQ_RESET) == \
+        (req.ARM, req.RUN, req.HOLD, req.STOP, req.RESET_FAULTS)
+    assert node.FAULT_NAMES == {f.value: f.name for f in fl}
+    assert loop.FAULT_NAMES == {f.value: f.name for f in fl if f.value != 0}
+    assert (states.F_WATCHDOG, states.F_STROKE, states.F_FORCE, states.F_SUPPLY, states.F_COMMAND_E2E,
+            states.F_SENSOR, states.F_STOP, states.F_INTERNAL, states.F_LOCKSTEP) == tuple(range(1, 10))
+    assert [fl(states.F_STROKE).name, fl(states.F_LOCKSTEP).name] == ["STROKE_LIMIT", "LOCKSTEP_TIMEOUT"]
+    assert all(type(c) is int for c in (loop.RIG_FAULT, loop.REQ_STOP, states.F_WATCHDOG, node.REQ_RESET))
