@@ -24,6 +24,7 @@ import textwrap
 
 from controller.reports.numbers import fmt_number
 from rths_common import cliutil
+from rths_common.jsonsafe import sanitize
 
 PROG = "rths"
 
@@ -221,7 +222,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 1
     result = sw.analyse(run_dir, settings, cfg.test.rate_hz)
     plot = sw.plot_sweep(result, run_dir / "sweep.png")
-    (run_dir / "sweep.json").write_text(__import__("json").dumps(cliutil.sanitize(result), indent=2))
+    (run_dir / "sweep.json").write_text(__import__("json").dumps(sanitize(result), indent=2))
     if result["model_based_params"]:
         model_toml = tomlconfig.dumps({"compensation": {"name": "model_based",
                                                         "params": result["model_based_params"]}})

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from rths_common import cliutil
 from rths_common.errors import ConfigError
+from rths_common.jsonsafe import sanitize
 from rths_common.tomlconfig import load_toml
 
 log = logging.getLogger("rig_sim")
@@ -153,7 +154,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary["realtime"] = rt.as_dict()
     if args.report:
         try:
-            Path(args.report).write_text(json.dumps(cliutil.sanitize(summary), indent=2))
+            Path(args.report).write_text(json.dumps(sanitize(summary), indent=2))
         except OSError as err:
             raise ConfigError(f"cannot write the report: {err}", source=args.report, key="--report") from err
     log.info("stopped: state %s (first fault %s), %d commands, rig time %.3f s over %.3f s wall",

@@ -16,6 +16,7 @@ import traceback
 from typing import Any, Callable
 
 from rths_common.errors import RthsError
+from rths_common.jsonsafe import sanitize
 from rths_common.link import bus as busmod
 
 EXIT_OK = 0
@@ -124,19 +125,6 @@ def run_main(prog: str, parser: argparse.ArgumentParser, argv: list[str] | None,
 
 def print_json(data: Any) -> None:
     print(json.dumps(sanitize(data), indent=2, sort_keys=False, default=_json_default))
-
-
-def sanitize(data: Any) -> Any:
-    """JSON has no inf/NaN: non-finite floats become null (recursively)."""
-    import math
-
-    if isinstance(data, float):
-        return data if math.isfinite(data) else None
-    if isinstance(data, dict):
-        return {str(k): sanitize(v) for k, v in data.items()}
-    if isinstance(data, (list, tuple)):
-        return [sanitize(v) for v in data]
-    return data
 
 
 def _json_default(obj: Any) -> Any:

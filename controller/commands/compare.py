@@ -368,7 +368,7 @@ def identify_loop(scenario: Scenario, runner: _Runner, work: Path, target_m: np.
         sw.plot_sweep(result, run_dir / "sweep.png")
     except Exception as err:  # noqa: BLE001 - a plot failure must not lose the comparison
         log.warning("sweep plot failed: %s", err)
-    from rths_common.cliutil import sanitize
+    from rths_common.jsonsafe import sanitize
 
     (run_dir / "sweep.json").write_text(json.dumps(sanitize(result), indent=2))
     return result
@@ -559,7 +559,7 @@ def run_compare(scenario: Scenario, *, specs: Sequence[CompensatorSpec] | None =
         except Exception as err:  # noqa: BLE001 - a plot failure must not lose the numbers
             log.warning("comparison plots failed: %s", err)
     result["wall_time_s"] = time.monotonic() - t_start
-    from rths_common.cliutil import sanitize
+    from rths_common.jsonsafe import sanitize
 
     (out / "compare.json").write_text(json.dumps(sanitize(result), indent=2))
     (out / "compare.md").write_text(compare_markdown(result) + "\n")

@@ -26,6 +26,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from rths_common.jsonsafe import sanitize
+
 TELEMETRY_BIN = "telemetry.bin"
 TELEMETRY_SCHEMA = "telemetry.schema.json"
 FRAMES_BIN = "frames.bin"
@@ -136,15 +138,11 @@ class RunFolder:
         (self.path / name).write_text(text)
 
     def write_json(self, name: str, data: Any) -> None:
-        from rths_common.cliutil import sanitize
-
         tmp = self.path / (name + ".tmp")
         tmp.write_text(json.dumps(sanitize(data), indent=2))
         tmp.replace(self.path / name)  # atomic: a reader never sees half a file
 
     def event(self, kind: str, **fields: Any) -> None:
-        from rths_common.cliutil import sanitize
-
         rec = {"wall_time": round(time.time(), 6), "kind": kind, **fields}
         self._events.write(json.dumps(sanitize(rec)) + "\n")
 

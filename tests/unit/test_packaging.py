@@ -108,3 +108,30 @@ def test_readme_opens_with_the_two_commands_and_ci_runs_the_second():
     ci = (REPO / ".ci" / "run").read_text()
     assert re.search(r"^python -m pytest$", ci, re.M), ".ci/run must run the README's test command as is"
     assert "-eq 5" in ci, ".ci/run must handle pytest's exit code 5 (no tests collected)"
+
+
+_NOT_IN_THE_DATA_LAYER = ("can", "cantools", "rths_common.cliutil")
+
+
+def _modules_loaded(code: str) -> list[str]:
+    import subprocess
+    import sys
+
+    probe = f"import sys\n{code}\nprint(','.join(m for m in {_NOT_IN_THE_DATA_LAYER!r} if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=REPO)
+    return [m for m in out.stdout.strip().split(",") if m]
+
+
+@pytest.mark.parametrize("module", ["controller.reports.metrics", "controller.reports.numbers",
+                                    "rths_common.jsonsafe", "rths_common.delay"])
+def test_the_data_layer_does_not_pull_in_the_cli_or_the_bus(module):
+    # the metrics and the run folder are read by tools and notebooks without python-can or a CLI
+    assert _modules_loaded(f"import {module}") == []
+
+
+def test_a_run_folder_is_written_without_the_cli_or_the_bus(tmp_path):
+    code = ("from controller.runtime.telemetry import RunFolder\n"
+            f"rf = RunFolder({str(tmp_path)!r}, (), 16)\n"
+            "rf.write_json('m.json', {'x': float('nan')}); rf.event('state', state='DONE')")
+    assert _modules_loaded(code) == []
+    assert (tmp_path / "m.json").read_text().replace(" ", "").replace("\n", "") == '{"x":null}'
