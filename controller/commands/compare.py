@@ -310,10 +310,10 @@ class _Runner:
 
         rig = None
         if self.realtime:  # one rig process per run: every run starts from the same rig state
-            from controller.commands.demo import _start_rig
+            from controller.commands.rigproc import start_rig
 
             run_dir.parent.mkdir(parents=True, exist_ok=True)
-            rig = _start_rig(self.rig_args(seed, cfg.test.rate_hz),
+            rig = start_rig(self.rig_args(seed, cfg.test.rate_hz),
                              run_dir.parent / f"{run_dir.name}.rig-sim.log", self.say)
         try:
             _, metrics = run_test(cfg, bus_spec=self.spec_for(seed), out_dir=None, base_dir=base_dir,
@@ -322,9 +322,9 @@ class _Runner:
                                   run_dir=run_dir)
         finally:
             if rig is not None:
-                from controller.commands.demo import _stop_rig
+                from controller.commands.rigproc import stop_rig
 
-                _stop_rig(rig)
+                stop_rig(rig)
         return metrics
 
 

@@ -13,21 +13,17 @@ the lockstep clock (fast; used by the tests).
 from __future__ import annotations
 
 import importlib.resources
-import os
-import signal
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controller.commands.rigproc import start_rig, stop_rig
 from controller.runtime.safety import machine_caused_abort
 from rths_common.errors import RthsError
 
 __all__ = ["DEMO_CASES", "DemoCase", "run_demo", "scenario_path", "scenario_names", "format_summary"]
 
-RIG_READY_TIMEOUT_S = 30.0
 # A shared VM stalls both processes for 10–80 ms now and then (DESIGN §5: design for it). The demo
 # rides through such stalls instead of aborting on them: feedback may be missing for up to 100 cycles
 # (default 4) and the simulated rig's watchdog waits 200 ms (default 20 ms). Real tests keep the
@@ -37,7 +33,6 @@ DEMO_RIG_WATCHDOG_S = 0.2
 # A case aborted by the machine (controller.runtime.safety.machine_caused_abort) runs once more if the
 # time budget allows, and says so. Instability aborts are never retried.
 DEMO_BUDGET_S = 170.0
-RIG_STOP_TIMEOUT_S = 15.0
 HEADLINE_KEYS = ("J1_ms", "J2_pct", "J3_pct", "J4_pct", "J5_pct", "J6_pct", "J7_pct", "J8_pct", "J9_pct")
 
 
@@ -99,54 +94,6 @@ class DemoResult:
                 "wall_time_s": self.wall_time_s, "rig": self.rig, "rig_pids": self.rig_pids,
                 "cases": self.cases,
                 "problems": self.problems, "machine": self.machine}
-
-
-# ------------------------------------------------------------------------------------- the rig
-
-def _start_rig(bus_args: Sequence[str], log_path: Path, say: Callable[[str], None],
-               env: dict[str, str] | None = None) -> subprocess.Popen:
-    """``rig-sim run`` (real time) with ``bus_args``; returns once it printed its ready line.
-
-    ``env``: extra environment variables (e.g. ``RTHS_HUB_RT=0`` for a hub the rig starts)."""
-    cmd = [sys.executable, "-m", "rig_sim", "run", *bus_args]
-    say(f"starting the rig simulator: {' '.join(cmd[1:])} (log: {log_path})")
-    log = open(log_path, "w")  # noqa: SIM115 - closed by the caller through proc.log_file
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True, env={**os.environ, **(env or {})})
-    proc.log_file = log  # type: ignore[attr-defined]
-    deadline = time.monotonic() + RIG_READY_TIMEOUT_S
-    while time.monotonic() < deadline:
-        text = log_path.read_text(errors="replace")
-        for line in text.splitlines():
-            if "ready" in line:
-                say(line.strip())
-                return proc
-        if proc.poll() is not None:
-            log.close()
-            raise DemoError(f"rig-sim exited with status {proc.returncode} before it was ready:\n"
-                            + log_path.read_text(errors="replace")[-2000:])
-        time.sleep(0.05)
-    _stop_rig(proc)
-    raise DemoError(f"rig-sim printed no ready line within {RIG_READY_TIMEOUT_S:g} s (log: {log_path})")
-
-
-def _stop_rig(proc: subprocess.Popen | None) -> int | None:
-    """SIGTERM (the rig nulls its valve and exits), SIGKILL if it does not within the timeout."""
-    if proc is None:
-        return None
-    try:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=RIG_STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=5)
-    finally:
-        log = getattr(proc, "log_file", None)
-        if log is not None:
-            log.close()
-    return proc.returncode
 
 
 # ------------------------------------------------------------------------------------- the demo
@@ -242,7 +189,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
             rig = None
             try:
                 if not inproc:  # a fresh rig per case: no state (or latched FAULT) carries over
-                    rig = _start_rig(rig_args, out / f"rig-sim-{i}-{attempt}.log", say, env=rig_env)
+                    rig = start_rig(rig_args, out / f"rig-sim-{i}-{attempt}.log", say, env=rig_env)
                     result.rig = f"rig-sim run (real time, one process per case) on {spec.describe()}"
                     result.rig_pids.append(rig.pid)
                 progress, close = progress_factory(case.label) if progress_factory else (None, lambda: None)
@@ -254,7 +201,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
                 finally:
                     close()
             finally:
-                code = _stop_rig(rig)
+                code = stop_rig(rig)
                 if rig is not None:
                     say(f"rig simulator stopped (exit status {code})")
             summary = _case_summary(case, run_dir, metrics)

@@ -105,7 +105,7 @@ def test_demo_stops_before_the_rig_on_cannot_hold(tmp_path, monkeypatch, capsys,
     def no_rig(*_a, **_k):
         raise AssertionError("the rig was started although the machine cannot hold the rate")
 
-    monkeypatch.setattr(demo, "_start_rig", no_rig)
+    monkeypatch.setattr(demo, "start_rig", no_rig)
     code = rths_cli.main(["demo", "--out", str(tmp_path / "demo"), "-i", "hub", "--hub-port", "1"])
     err = capsys.readouterr().err
     assert code == 1
@@ -127,7 +127,7 @@ def test_demo_force_goes_on_to_start_the_rig(tmp_path, monkeypatch):
         started.append(env)
         raise Started
 
-    monkeypatch.setattr(demo, "_start_rig", fake_rig)
+    monkeypatch.setattr(demo, "start_rig", fake_rig)
     said: list[str] = []
     cpus = sorted(os.sched_getaffinity(0))
     with pytest.raises(Started):
@@ -153,7 +153,7 @@ def test_demo_without_rt_starts_the_rig_without_rt(tmp_path, monkeypatch):
         seen.update(args=list(args), env=env)
         raise Started
 
-    monkeypatch.setattr(demo, "_start_rig", fake_rig)
+    monkeypatch.setattr(demo, "start_rig", fake_rig)
     with pytest.raises(Started):
         demo.run_demo(tmp_path / "demo", spec=_hub_spec(), realtime_privileges=False)
     assert "--no-rt" in seen["args"] and seen["env"] == {"RTHS_HUB_RT": "0"}
