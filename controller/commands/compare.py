@@ -45,14 +45,19 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from controller.config.compare_scenario import (CompareSection, CompensatorSpec, Scenario, default_specs,
+                                                load_scenario, parse_compensator_spec)
+from controller.reports.compare_report import compare_markdown, compare_plots, identified_summary, verdict_text
 from controller.reports.numbers import fmt_number, percentiles
 from rths_common.errors import ConfigError, RthsError
-from rths_common.tomlconfig import from_mapping, load_toml, param, set_dotted
+from rths_common.tomlconfig import from_mapping, set_dotted
 
 log = logging.getLogger(__name__)
 
+# the scenario (controller/config/compare_scenario.py) and the table (controller/reports/compare_report.py)
+# are re-exported: a comparison is loaded, run and printed through this module
 __all__ = ["CompareSection", "CompensatorSpec", "Scenario", "load_scenario", "parse_compensator_spec",
-           "default_specs", "identify_loop", "anchor_params", "run_compare", "compare_markdown",
+           "default_specs", "identify_loop", "anchor_params", "run_compare", "compare_markdown", "verdict_text",
            "window_j2_pct", "replay_step_time_us"]
 
 #: compensators that take an identified delay (key delay_s) when the sweep tunes the anchors
@@ -67,135 +72,7 @@ class CompareError(RthsError, RuntimeError):
     """A comparison could not run (the sweep failed, the rig did not start, ...)."""
 
 
-@dataclass(frozen=True)
-class CompareSection:
-    """``[compare]``: how ``rths compare`` runs a scenario."""
-
-    rig: str = param("default", doc="rig: 'default', 'benchmark' or a rig TOML (relative to the scenario)")
-    seeds: tuple[int, ...] = param((0,), ge=0, doc="rig noise seeds; one run per compensator and seed")
-    compensators: tuple[str, ...] = param((), doc="compensator specs NAME[:KEY=VALUE...] "
-                                                  "(default: every registered one with its defaults)")
-    tuning: str = param("sweep", choices=("sweep", "defaults"),
-                        doc="sweep: give the anchors the delay and model a sweep identifies; "
-                            "defaults: registered defaults only")
-    sweep_amplitude_m: float = param(0.002, unit="m", gt=0.0, le=0.05, doc="chirp amplitude of the sweep")
-    sweep_f1_hz: float = param(20.0, unit="Hz", gt=0.0, le=200.0, doc="end frequency of the sweep")
-    sweep_duration_s: float = param(40.0, unit="s", ge=5.0, le=600.0, doc="length of the sweep")
-    event_s: float | None = param(None, unit="s", ge=0.0,
-                                  doc="time of a plant change on the target's clock (RUNNING time): "
-                                      "J2 over the 2 s after it and J2 from 2 s after it to the end")
-    noise_rms_m: float = param(5.0e-6, unit="m", ge=0.0, le=0.01,
-                               doc="displacement noise of the rig for the J2 floor (default rig LVDT "
-                                   "chain 5 um; benchmark rig 1.6e-5), unless the rig file sets "
-                                   "[transducer] noise_rms_m")
-    steady_from_s: float | None = param(None, unit="s", ge=0.0,
-                                        doc="also report J2 from this RUNNING time to the end")
-    target: dict = param(default_factory=dict, doc="a scenario target table (kind = sdof_record) "
-                                                   "used instead of [target]")
-    params: dict = param(default_factory=dict,
-                         doc="per-compensator parameter tables [compare.params.NAME]")
-
-
-@dataclass(frozen=True)
-class CompensatorSpec:
-    """One row of the comparison: a registered compensator and parameter overrides."""
-
-    name: str
-    params: tuple[tuple[str, Any], ...] = ()
-    label: str = ""
-
-    @property
-    def title(self) -> str:
-        return self.label or self.name
-
-
-def parse_compensator_spec(text: str) -> CompensatorSpec:
-    """``NAME`` or ``NAME:KEY=VALUE[:KEY=VALUE...]`` (values are TOML literals) -> spec.
-
-    Examples: ``osi``, ``osi:n_u=3:lambda=0.96``, ``polynomial:order=1``.
-    """
-    from rths_common.cliutil import parse_key_values
-    from controller.compensation import REGISTRY
-
-    name, *items = [p.strip() for p in str(text).split(":")]
-    if name not in REGISTRY:
-        raise ConfigError(f"unknown compensator {name!r}; registered: {', '.join(REGISTRY)}",
-                          source="compensator spec", key=text)
-    params = parse_key_values(items, f"compensator spec {text!r}")
-    return CompensatorSpec(name, tuple(params.items()), label=str(text).strip() if items else name)
-
-
-def default_specs() -> list[CompensatorSpec]:
-    """Every registered compensator with its defaults, in registry order."""
-    from controller.compensation import REGISTRY
-
-    return [CompensatorSpec(n, (), n) for n in REGISTRY]
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """A loaded compare scenario: the test definition (without a compensator) and its ``[compare]``."""
-
-    path: Path
-    test_data: dict
-    compare: CompareSection
-    target_cfg: Any | None  # a controller.config.scenario_targets config, or None (the test has [target])
-
-    @property
-    def name(self) -> str:
-        return str(self.test_data.get("test", {}).get("name", self.path.stem))
-
-    def rig_channel(self) -> str:
-        rig = self.compare.rig
-        if rig in ("default", "benchmark"):
-            return rig
-        path = Path(rig)
-        return str(path if path.is_absolute() else (self.path.parent / path).resolve())
-
-    def rig_noise_rms_m(self) -> float:
-        """Transducer noise for the J2 floor: the rig file's ``[transducer] noise_rms_m`` if it sets
-        it, else ``[compare] noise_rms_m`` (the controller never imports the rig simulator)."""
-        channel = self.rig_channel()
-        if channel not in ("default", "benchmark"):
-            try:
-                value = load_toml(channel).get("transducer", {}).get("noise_rms_m")
-            except (OSError, ConfigError):
-                value = None
-            if isinstance(value, (int, float)) and value >= 0:
-                return float(value)
-        return self.compare.noise_rms_m
-
-
-def load_scenario(path: str | Path) -> Scenario:
-    """Load a compare scenario strictly (errors name the key and the file)."""
-    from controller.config.scenario_targets import scenario_target_from_mapping
-
-    path = Path(path)
-    data = load_toml(path)
-    section = from_mapping(CompareSection, data.pop("compare", {}), source=str(path), prefix="compare")
-    if "compensation" in data:
-        raise ConfigError("a compare scenario has no [compensation] table: rths compare runs every "
-                          "compensator (set their parameters in [compare.params.NAME])",
-                          source=str(path), key="compensation")
-    target_cfg = None
-    if section.target:
-        if data.get("target"):
-            raise ConfigError("give either [target] or [compare.target], not both", source=str(path),
-                              key="compare.target")
-        target_cfg = scenario_target_from_mapping(section.target, source=str(path))
-    elif not data.get("target") and data.get("test", {}).get("kind", "tracking") == "tracking":
-        raise ConfigError("a tracking scenario needs a [target] or a [compare.target] table", source=str(path),
-                          key="target")
-    for name, table in section.params.items():
-        parse_compensator_spec(name)
-        if not isinstance(table, dict):
-            raise ConfigError(f"expected a table of parameters, got {table!r}", source=str(path),
-                              key=f"compare.params.{name}")
-    return Scenario(path, data, section, target_cfg)
-
-
 # ------------------------------------------------------------------------------------------ helpers
-
 def window_j2_pct(target_m: np.ndarray, measured_m: np.ndarray, t_s: np.ndarray, t0_s: float,
                   t1_s: float) -> float:
     """J2 over ``t0 <= t < t1``: 100·rms(x_m − x_t)/σ(x_t) with σ of the target in the same window."""
@@ -550,12 +427,12 @@ def run_compare(scenario: Scenario, *, specs: Sequence[CompensatorSpec] | None =
     result: dict[str, Any] = {
         "scenario": str(scenario.path), "name": scenario.name, "rig": c.rig, "law": base_cfg.control.law,
         "clock": "realtime" if realtime else "lockstep", "rate_hz": base_cfg.test.rate_hz, "seeds": seeds,
-        "tuning": tuning, "identified": _identified_summary(identified), "event_s": c.event_s,
+        "tuning": tuning, "identified": identified_summary(identified), "event_s": c.event_s,
         "rows": rows, "out_dir": str(out), "plots": [],
     }
     if plots and rows:
         try:
-            result["plots"] = [str(p) for p in _plots(rows, out, scenario, dt)]
+            result["plots"] = [str(p) for p in compare_plots(rows, out, scenario, dt)]
         except Exception as err:  # noqa: BLE001 - a plot failure must not lose the numbers
             log.warning("comparison plots failed: %s", err)
     result["wall_time_s"] = time.monotonic() - t_start
@@ -564,99 +441,3 @@ def run_compare(scenario: Scenario, *, specs: Sequence[CompensatorSpec] | None =
     (out / "compare.json").write_text(json.dumps(sanitize(result), indent=2))
     (out / "compare.md").write_text(compare_markdown(result) + "\n")
     return result
-
-
-def _identified_summary(identified: Mapping[str, Any] | None) -> dict[str, Any] | None:
-    if not identified:
-        return None
-    return {"delay_ms_at_target": identified["delay_s_at_target"] * 1e3,
-            "max_delay_ms_at_target": identified.get("max_delay_s_at_target", math.nan) * 1e3,
-            "osi_k_lag": identified.get("osi_k_lag"),
-            "delay_ms_overall": identified["delay_ms_overall"],
-            "delay_ms_mean_0_5_to_5hz": identified["delay_ms_mean_0_5_to_5hz"],
-            "model_based_params": identified.get("model_based_params"), "run_dir": identified.get("run_dir")}
-
-
-def _plots(rows: list[dict[str, Any]], out: Path, scenario: Scenario, dt_s: float) -> list[Path]:
-    from controller.reports import plots
-    from controller.runtime.safety import RUNNING, STATE_CODE
-    from controller.runtime.telemetry import read_telemetry
-
-    ts, xs, ms, labels, areas = [], [], [], [], []
-    for r in rows:
-        tel = read_telemetry(Path(r["runs"][0]["run_dir"]))
-        run = tel[tel["state"] == STATE_CODE[RUNNING]]
-        ts.append(np.arange(len(run)) * dt_s)
-        xs.append(np.asarray(run["target_m"]))
-        ms.append(np.asarray(run["measured_m"]))
-        labels.append(r["compensator"])
-        areas.append(r["runs"][0].get("loop_area"))
-    title = f"{scenario.name}: every compensator (seed {rows[0]['runs'][0]['seed']})"
-    return [plots.phase_plane(out / "compare_phase_plane.png", xs, ms, labels=labels, loop_areas=areas,
-                              title=title),
-            plots.target_vs_measured(out / "compare_target_vs_measured.png", ts, xs[0], ms, labels=labels,
-                                     title=title),
-            plots.tracking_error(out / "compare_tracking_error.png", ts, [m - x for m, x in zip(ms, xs)],
-                                 labels=labels, noise_rms_m=scenario.rig_noise_rms_m(), title=title)]
-
-
-def compare_markdown(result: Mapping[str, Any]) -> str:
-    """The comparison table (markdown): one line per compensator, seeds aggregated (mean; J2 range)."""
-    rows = result["rows"]
-    event = result.get("event_s") is not None
-    steady = any("J2_steady_pct" in r for r in rows)
-    head = ["compensator", "J1 ms", "J2 %", "J2 range %", "J3 %", "loop area"]
-    if event:
-        head += ["J2 2 s after change %", "J2 after that %"]
-    if steady:
-        head += ["J2 steady %"]
-    head += ["fallbacks", "loop compute p50 µs", "step() p50 / p99 µs", "state"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        cells = [r["compensator"], fmt_number(r.get("J1_ms")), fmt_number(r.get("J2_pct")),
-                 f"{fmt_number(r.get('J2_pct_min'))}–{fmt_number(r.get('J2_pct_max'))}", fmt_number(r.get("J3_pct")),
-                 fmt_number(r.get("loop_area"), ".4f")]
-        if event:
-            cells += [fmt_number(r.get("J2_after_event_pct")), fmt_number(r.get("J2_steady_after_event_pct"))]
-        if steady:
-            cells += [fmt_number(r.get("J2_steady_pct"))]
-        cells += [fmt_number(r.get("fallbacks"), ".1f"),
-                  fmt_number(r.get("loop_compute_us_p50"), ".0f"),
-                  f"{fmt_number(r.get('step_us_p50'), '.1f')} / {fmt_number(r.get('step_us_p99'), '.1f')}",
-                  "DONE" if r.get("all_done") else "ABORT"]
-        lines.append("| " + " | ".join(cells) + " |")
-    floor = [r.get("J2_noise_floor_pct") for r in rows if r.get("J2_noise_floor_pct") is not None]
-    ident = result.get("identified")
-    notes = [f"scenario {Path(result['scenario']).name}, rig {result['rig']}, law {result['law']}, "
-             f"{result['clock']}, {result['rate_hz']:g} Hz, seeds {', '.join(map(str, result['seeds']))}"]
-    if floor:
-        notes.append(f"J2 noise floor σ_noise/σ(x_t): {np.mean(floor):.2f} %")
-    if ident:
-        notes.append(f"anchors tuned by the sweep: delay {ident['delay_ms_at_target']:.2f} ms at the target's "
-                     f"frequencies" + (", 3-pole model for model_based" if ident.get("model_based_params") else "")
-                     + (f"; OSI k_lag {ident['osi_k_lag']} from seed Eq. 3 (largest lag in the target's band "
-                        f"{ident['max_delay_ms_at_target']:.2f} ms)" if ident.get("osi_k_lag") else ""))
-    verdict = verdict_text(rows)
-    if verdict:
-        notes.append(verdict)
-    return "\n".join(lines) + "\n\n" + "\n".join(f"* {n}" for n in notes)
-
-
-def verdict_text(rows: Sequence[Mapping[str, Any]]) -> str:
-    """Who has the lowest mean J2; where an anchor beats OSI, say so."""
-    valid = [r for r in rows if r.get("J2_pct") is not None]
-    if not valid:
-        return ""
-    best = min(valid, key=lambda r: r["J2_pct"])
-    osi = [r for r in valid if r["name"] == "osi"]
-    anchors = [r for r in valid if r["name"] not in ("osi", "none")]
-    text = f"lowest J2: {best['compensator']} ({best['J2_pct']:.2f} %)"
-    if osi and anchors:
-        o = min(osi, key=lambda r: r["J2_pct"])
-        a = min(anchors, key=lambda r: r["J2_pct"])
-        if a["J2_pct"] < o["J2_pct"]:
-            text += (f"; an anchor beats OSI: {a['compensator']} {a['J2_pct']:.2f} % < "
-                     f"{o['compensator']} {o['J2_pct']:.2f} %")
-        else:
-            text += f"; OSI ({o['compensator']}) beats every anchor (best anchor {a['compensator']} {a['J2_pct']:.2f} %)"
-    return text
