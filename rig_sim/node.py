@@ -32,24 +32,22 @@ See ``docs/rig_node.md`` for the state machine, the timers and what each fault l
 """
 from __future__ import annotations
 
-import heapq
 import itertools
 import logging
 import math
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
 from typing import Any
 
 import can
 
-from rths_common.errors import ConfigError
 from rths_common.link import codec
 from rths_common.link.values import CommandMode, ControlRequest, Fault, RigState
-from rths_common.link.wire import frame_bits
 from rig_sim.faults import FaultPlan
 from rig_sim.gaps import GapHandling
+from rig_sim.frames_out import FramesOut
+from rig_sim.node_settings import NodeReport, NodeSettings
+from rig_sim.wire_time import BusLoadMeter, EmulatedWire
 from rig_sim.states import (ARMED, F_COMMAND_E2E, F_FORCE, F_INTERNAL, F_LOCKSTEP, F_SENSOR, F_STOP,  # noqa: F401
                             F_STROKE, F_SUPPLY, F_WATCHDOG, FAULT, OFF, RUNNING)
 
@@ -60,114 +58,13 @@ REQ_NONE, REQ_ARM, REQ_RUN, REQ_HOLD, REQ_STOP, REQ_RESET = (
     int(r) for r in (ControlRequest.NONE, ControlRequest.ARM, ControlRequest.RUN, ControlRequest.HOLD,
                      ControlRequest.STOP, ControlRequest.RESET_FAULTS))
 MODE_ACTIVE = int(CommandMode.ACTIVE)
-FAULTS = {  # first_fault code -> status bit signal
-    F_WATCHDOG: "fault_watchdog", F_STROKE: "fault_stroke", F_FORCE: "fault_force", F_SUPPLY: "fault_supply",
-    F_COMMAND_E2E: "fault_command_e2e", F_SENSOR: "fault_sensor", F_STOP: "fault_stop_request",
-    F_INTERNAL: "fault_internal", F_LOCKSTEP: "fault_watchdog",
-}
 FAULT_NAMES = {int(f): f.name for f in Fault}
 BAD_COMMAND_CLASSES = frozenset((codec.CRC_ERROR, codec.WRONG_LENGTH, codec.OUT_OF_RANGE,
                                  codec.COUNTER_REPEAT))
-_STATUS_BITS = tuple(sorted(set(FAULTS.values())))
 _NS = 1_000_000_000
-_FRAME_BITS = tuple(frame_bits(n) for n in range(65))  # by data length (classical and FD lengths)
 
 
-@dataclass(frozen=True)
-class NodeSettings:
-    """How the node runs (from the CLI and the rig configuration's [safety] table).
-
-    Validated here (a :class:`ConfigError` naming the setting), so that a bad value stops the program
-    before any bus is opened.
-    """
-
-    clock: str = "realtime"                 # "realtime" | "lockstep"
-    period_s: float = 1e-3                  # controller period: lockstep step, hydraulics cadence
-    watchdog_timeout_s: float = 0.005
-    lockstep_timeout_s: float = 1.0         # wall-clock watchdog in lockstep mode (inf: off)
-    status_period_s: float = 0.1
-    hydraulics_every: int = 10
-    stroke_limit_m: float = 0.095
-    force_limit_n: float = 40e3
-    min_supply_pressure_pa: float = 15e6
-    wire_bitrate: int | None = None         # emulate CAN wire time at this bitrate (None: off)
-    max_catch_up_s: float = 0.2             # realtime: a longer stall is skipped, not integrated
-    #                                         (lockstep: the longest tick gap integrated)
-    valve_hold_s: float = 0.0               # no valid command this long while RUNNING -> valve null (0: off)
-    command_error_budget: float = 10.0      # leaky bucket: +1 per bad command frame, -0.1 per good
-
-    def __post_init__(self) -> None:
-        def need(ok: bool, key: str, text: str, got: Any) -> None:
-            if not ok:
-                raise ConfigError(f"expected {key} {text}, got {got!r}", source="rig node settings", key=key)
-
-        need(self.clock in ("realtime", "lockstep"), "clock", "'realtime' or 'lockstep'", self.clock)
-        need(0 < self.period_s <= 1.0, "period_s", "in (0, 1] s (rate >= 1 Hz)", self.period_s)
-        need(0 < self.watchdog_timeout_s <= 10.0, "watchdog_timeout_s", "in (0, 10] s", self.watchdog_timeout_s)
-        need(self.lockstep_timeout_s > 0, "lockstep_timeout_s", "> 0 s (inf: off)", self.lockstep_timeout_s)
-        need(self.status_period_s > 0, "status_period_s", "> 0 s", self.status_period_s)
-        need(isinstance(self.hydraulics_every, int) and self.hydraulics_every >= 1, "hydraulics_every",
-             "an integer >= 1", self.hydraulics_every)
-        need(self.stroke_limit_m > 0, "stroke_limit_m", "> 0 m", self.stroke_limit_m)
-        need(self.force_limit_n > 0, "force_limit_n", "> 0 N", self.force_limit_n)
-        need(self.min_supply_pressure_pa >= 0, "min_supply_pressure_pa", ">= 0 Pa", self.min_supply_pressure_pa)
-        need(self.wire_bitrate is None or 1_000 <= self.wire_bitrate <= 10_000_000, "wire_bitrate",
-             "in 1000..10000000 bit/s", self.wire_bitrate)
-        need(self.max_catch_up_s > 0, "max_catch_up_s", "> 0 s", self.max_catch_up_s)
-        need(self.command_error_budget >= 0, "command_error_budget", ">= 0", self.command_error_budget)
-        need(self.valve_hold_s == 0 or self.period_s < self.valve_hold_s <= 10.0, "valve_hold_s",
-             f"0 (off) or in ({self.period_s:g}, 10] s (longer than one command period)", self.valve_hold_s)
-
-
-@dataclass
-class NodeReport:
-    """What the node did (written by ``rig-sim run --report``, read by tests and benchmarks).
-
-    ``sim_time_s / wall_time_s`` is the real-time factor (1 when the rig keeps up); ``catch_up_clipped``
-    counts stalls longer than ``max_catch_up_s`` whose excess time was skipped rather than integrated;
-    ``max_lag_s`` is the largest lag of the physics behind the wall clock found at a wake-up (real
-    time) and ``max_lag_at_s`` the rig time when it happened, ``cpu_time_s`` the process CPU time
-    spent in :meth:`RigNode.run`.
-    ``bus_load`` is the emulated wire's load over the whole run, ``bus_load_peak_1s`` the highest over
-    a whole one-second window (both ``None`` without ``wire_bitrate``); ``bus_load_1s`` the load of
-    each whole window (the last hour at most). ``watchdog_silence_s`` is the
-    command silence the watchdog measured when it tripped. ``valve_current_a`` / ``spool_norm`` are the
-    valve's state at exit (0 at null). ``valve_holds`` counts the times the valve hold nulled a held
-    command, ``valve_holds_waived`` (real time) the silences it let pass because the next command's
-    tick showed a late delivery, not a controller stall; ``tick_gaps`` the lockstep commands that advanced more than one period, ``max_tick_gap``
-    the largest such gap in periods.
-    """
-
-    state: str = "OFF"
-    first_fault: str = "NONE"
-    clock: str = "realtime"
-    commands_valid: int = 0
-    commands_rejected: int = 0
-    feedback_sent: int = 0
-    hydraulics_sent: int = 0
-    status_sent: int = 0
-    sim_time_s: float = 0.0
-    wall_time_s: float = 0.0
-    catch_up_clipped: int = 0
-    max_lag_s: float = 0.0
-    max_lag_at_s: float = 0.0
-    cpu_time_s: float | None = None
-    bus_load: float | None = None
-    bus_load_peak_1s: float | None = None
-    bus_load_1s: list[float] = field(default_factory=list)
-    watchdog_silence_s: float | None = None
-    valve_current_a: float = 0.0
-    spool_norm: float = 0.0
-    faults_injected: dict[str, int] = field(default_factory=dict)
-    valve_holds: int = 0
-    valve_holds_waived: int = 0
-    tick_gaps: int = 0
-    max_tick_gap: int = 0
-    link: dict[str, Any] = field(default_factory=dict)
-    transitions: list[tuple[float, str, str]] = field(default_factory=list)
-
-
-class RigNode(GapHandling):
+class RigNode(GapHandling, FramesOut):
     """One rig on one bus. ``run()`` serves until ``stop`` is set; ``poll()`` serves one wake-up.
 
     Parameters
@@ -200,7 +97,9 @@ class RigNode(GapHandling):
         self._stamps = clock_ns is time.perf_counter_ns
         self._epoch_minus_wall_ns = time.time_ns() - time.perf_counter_ns()
         self._last_arrival_ns = 0
-        self._wire = bool(settings.wire_bitrate) and not self._lockstep  # emulated wire time (real time)
+        # emulated wire time (real time only: in lockstep the rig's time is the controller's)
+        self._wire = EmulatedWire(settings.wire_bitrate) if settings.wire_bitrate and not self._lockstep else None
+        self._load = BusLoadMeter()
         self._period_ns = int(round(settings.period_s * _NS))
         self._status_period_ns = int(round(settings.status_period_s * _NS))
         self._hyd_period_ns = settings.hydraulics_every * self._period_ns
@@ -230,14 +129,7 @@ class RigNode(GapHandling):
         self._supply_lost = False
         self._outbox: list[tuple[int, int, can.Message]] = []  # (due, seq, frame): held back until due
         self._fifo_due: dict[int, int] = {}   # per CAN ID: due time of the newest frame queued
-        self._on_wire: deque[tuple[int, can.Message]] = deque()  # (end of transmission, frame)
         self._seq = itertools.count()
-        self._wire_free_ns = 0
-        self._bits_total = 0
-        self._win_index = 0
-        self._win_bits = 0
-        self._win_peak_bits: int | None = None
-        self._win_history: deque[int] = deque(maxlen=3600)
         self.report = NodeReport(clock=settings.clock)
 
     # ------------------------------------------------------------------ main loop
@@ -317,14 +209,13 @@ class RigNode(GapHandling):
         now = self._now_ns()
         try:
             self._send_status()
-            for _, msg in self._on_wire:
+            for msg in self._wire.drain() if self._wire is not None else ():
                 self._send(msg)
             for _, _, msg in sorted(self._outbox, key=lambda item: item[:2]):
                 self._send(msg)
         except Exception:  # noqa: BLE001 - on the way out a dead bus must not hide the report
             pass
         self._outbox.clear()
-        self._on_wire.clear()
         self._fill_report(now)
 
     def _sched_ns(self) -> int:
@@ -338,8 +229,8 @@ class RigNode(GapHandling):
             due.append(hyd_due)
         if self._outbox:
             due.append(self._outbox[0][0])
-        if self._on_wire:
-            due.append(self._on_wire[0][0])
+        if self._wire:
+            due.append(self._wire.next_done_ns())
         if self.state in (ARMED, RUNNING) and self._last_cmd_ns is not None:
             due.append(self._last_cmd_ns + int(self.s.watchdog_timeout_s * _NS) + 1)
             if self._hold_waiting:  # the valve hold's verdict by deadline
@@ -525,134 +416,6 @@ class RigNode(GapHandling):
             self._status_dirty = True
             self.valve_v = 0.0  # every transition starts from null; RUNNING takes the next command
 
-    # ------------------------------------------------------------------ frames out
-    def _send_feedback(self, echo: int) -> None:
-        smp = self.plant.sample()
-        disp = smp.disp_m
-        t = self.sim_time_s
-        fault = None
-        if self.faults:
-            if self.faults.sensor(t, "stuck_sensor"):
-                if self._stuck_disp is None:
-                    self._stuck_disp = disp
-                    self.faults.injected["stuck_sensor"] += 1
-                disp = self._stuck_disp
-            else:
-                self._stuck_disp = None
-            noisy = self.faults.sensor(t, "noisy_sensor")
-            if noisy:
-                disp += self.faults.gauss(noisy.noise_m)
-            fault = self.faults.frame_fault(t)
-        values = {"command_counter_echo": echo, "disp_m": _clip(disp, 0.5), "force_n": _clip(smp.force_n, 5e5)}
-        if fault is not None and fault.kind == "freeze_counter":
-            if self._frozen_counter is None:
-                self._frozen_counter = self.link.last_tx_counter("RIG_Feedback")
-            msg = self.link.encode("RIG_Feedback", values, counter=self._frozen_counter)
-        else:
-            self._frozen_counter = None
-            msg = self.link.encode("RIG_Feedback", values)
-        self.report.feedback_sent += 1
-        now = self._sched_ns()
-        if fault is None or fault.kind == "freeze_counter":
-            self._emit(msg, now)
-        elif fault.kind == "drop":
-            return
-        elif fault.kind == "delay":
-            self._emit(msg, now + int(round(fault.delay_s * _NS)))
-        elif fault.kind == "duplicate":
-            self._emit(msg, now)
-            self._emit(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
-                                   is_extended_id=False), now)
-        elif fault.kind == "corrupt":
-            data = bytearray(msg.data)
-            idx, mask = self.faults.corrupt_index(len(data))
-            data[idx] ^= mask
-            self._emit(can.Message(arbitration_id=msg.arbitration_id, data=bytes(data),
-                                   is_extended_id=False), now)
-
-    def _send_hydraulics(self) -> None:
-        smp = self.plant.sample()
-        self._emit(self.link.encode("RIG_Hydraulics", {
-            "p_a_pa": _clamp(smp.p_a_pa, 0.0, 32.766e6), "p_b_pa": _clamp(smp.p_b_pa, 0.0, 32.766e6),
-            "supply_pa": _clamp(smp.supply_pa, 0.0, 40.95e6),
-            "valve_current_a": _clamp(smp.current_a, -0.02048, 0.02047)}), self._sched_ns())
-        self.report.hydraulics_sent += 1
-        if not self._lockstep:
-            self._next_hyd_ns = self._now_ns() + self._hyd_period_ns
-
-    def _status(self, now_ns: int) -> None:
-        # lockstep: the 10 Hz status is counted in commands (rig time), see _command
-        if self._status_dirty or (not self._lockstep and now_ns >= self._next_status_ns):
-            self._send_status()
-
-    def _send_status(self) -> None:
-        values = {"rig_state": self.state, "first_fault": self.first_fault,
-                  "rx_error_count": min(4095, sum(self.link.stats.errors.values())
-                                        - self.link.stats.classes[codec.NOT_FOR_US]),
-                  "rig_time_s": _clamp(self.sim_time_s, 0.0, 16777.215)}
-        for sig in _STATUS_BITS:
-            values[sig] = 0
-        for code in self.fault_bits:
-            values[FAULTS[code]] = 1
-        self._emit(self.link.encode("RIG_Status", values), self._sched_ns())
-        self.report.status_sent += 1
-        self._status_dirty = False
-        if not self._lockstep:
-            self._next_status_ns = self._now_ns() + self._status_period_ns
-
-    def _emit(self, msg: can.Message, due_ns: int) -> None:
-        """Queue ``msg`` for ``due_ns`` (timer time base) and send what is due.
-
-        Frames of one CAN ID leave in the order they were queued (a CAN controller sends one ID's
-        frames first in, first out): a frame is never due before the one queued ahead of it, so a
-        held-back (``delay``) frame holds back the frames behind it instead of being overtaken.
-        """
-        arb = msg.arbitration_id
-        due_ns = max(due_ns, self._fifo_due.get(arb, due_ns))
-        self._fifo_due[arb] = due_ns
-        if not self._outbox and not self._wire and due_ns <= self._sched_ns():
-            self._send(msg)  # nothing held back and no wire: what the queue would do at once
-            return
-        heapq.heappush(self._outbox, (due_ns, next(self._seq), msg))
-        self._flush()
-
-    def _flush(self) -> None:
-        """Send every frame that is due; with wire emulation, each when the wire has carried it."""
-        if not self._outbox and not self._on_wire:
-            return
-        now = self._sched_ns()
-        wire = self._wire
-        while self._outbox and self._outbox[0][0] <= now:
-            due, _, msg = heapq.heappop(self._outbox)
-            if wire:  # it starts when the (emulated) wire is free and is received one frame time later
-                start = max(due, self._wire_free_ns)
-                self._wire_free_ns = start + frame_bits(len(msg.data)) * _NS // self.s.wire_bitrate
-                self._on_wire.append((self._wire_free_ns, msg))
-            else:
-                self._send(msg)
-        while self._on_wire and self._on_wire[0][0] <= now:
-            self._send(self._on_wire.popleft()[1])
-
-    def _send(self, msg: can.Message) -> None:
-        self._count_bits(len(msg.data))
-        try:
-            self.bus.send(msg)
-        except can.CanError as err:
-            log.warning("bus send failed: %s", err)
-
-    def _count_bits(self, dlc: int) -> None:
-        """Wire bits, total and per whole second of the timer time base (for the peak load)."""
-        bits = _FRAME_BITS[dlc] if 0 <= dlc <= 64 else frame_bits(dlc)
-        self._bits_total += bits
-        t_ns = self._rig_ns if self._lockstep else self._now_ns() - self._wall0_ns
-        index = t_ns // _NS
-        if index != self._win_index:  # a window is complete: windows are aligned to the rig's start
-            self._win_peak_bits = max(self._win_peak_bits or 0, self._win_bits)
-            self._win_history.append(self._win_bits)
-            self._win_index = index
-            self._win_bits = 0
-        self._win_bits += bits
-
     def _fill_report(self, now_ns: int) -> None:
         r = self.report
         r.state = STATE_NAMES[self.state]
@@ -661,25 +424,9 @@ class RigNode(GapHandling):
         r.wall_time_s = (now_ns - self._wall0_ns) * 1e-9
         if self.s.wire_bitrate:
             span_s = self._rig_ns * 1e-9 if self._lockstep else r.wall_time_s
-            if span_s > 0:
-                r.bus_load = self._bits_total / span_s / self.s.wire_bitrate
-            if self._win_peak_bits:
-                r.bus_load_peak_1s = self._win_peak_bits / self.s.wire_bitrate
-            r.bus_load_1s = [bits / self.s.wire_bitrate for bits in self._win_history]
+            r.bus_load, r.bus_load_peak_1s, r.bus_load_1s = self._load.loads(span_s, self.s.wire_bitrate)
         smp = self.plant.sample()
         r.valve_current_a = float(smp.current_a)
         r.spool_norm = float(smp.spool_norm)
         r.faults_injected = {k: v for k, v in self.faults.injected.items() if v}
         r.link = self.link.stats.as_dict()
-
-
-def _clip(value: float, limit: float) -> float:
-    if not math.isfinite(value):
-        return 0.0
-    return max(-limit, min(limit, value))
-
-
-def _clamp(value: float, lo: float, hi: float) -> float:
-    if not math.isfinite(value):
-        return lo
-    return max(lo, min(hi, value))

@@ -25,6 +25,7 @@ from rths_common.link.wire import frame_bits
 from rig_sim import node as rn
 from rig_sim.config import default_rig_config
 from rig_sim.faults import FaultPlan, parse_fault
+from rig_sim import frames_out
 from rig_sim.node import NodeSettings, RigNode
 from rig_sim.plant import PlantSample, build_plant
 
@@ -240,7 +241,7 @@ def test_limits_fault_with_their_code(disp_m, force_n, supply_pa, code):
     h.idle(0.002)
     assert h.node.state == rn.FAULT and h.node.first_fault == code
     status = h.received("RIG_Status")[-1][1].values
-    assert status["first_fault"] == code and status[rn.FAULTS[code]] == 1
+    assert status["first_fault"] == code and status[frames_out.FAULTS[code]] == 1
 
 
 def test_a_burst_of_corrupted_commands_faults_but_isolated_ones_do_not():
@@ -338,7 +339,7 @@ def test_wire_time_emulation_delays_frames_by_their_length_and_queues_them():
     assert t_fb - t_cmd == pytest.approx(frame_ns, abs=10_000)  # 10 us: the poll step of this test
     # two frames due at the same instant: the second leaves one frame time after the first
     h.node._emit(h.node.link.encode("RIG_Status", {"rig_state": 0, "first_fault": 0, "rx_error_count": 0,
-                                                    "rig_time_s": 0.0, **{s: 0 for s in rn._STATUS_BITS}}),
+                                                    "rig_time_s": 0.0, **{s: 0 for s in frames_out.STATUS_BITS}}),
                  h.clock.t_ns)
     h.node._emit(h.node.link.encode("RIG_Hydraulics", {"p_a_pa": 0, "p_b_pa": 0, "supply_pa": 0,
                                                        "valve_current_a": 0}), h.clock.t_ns)
