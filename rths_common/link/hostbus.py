@@ -37,30 +37,24 @@ from __future__ import annotations
 import errno
 import fcntl
 import logging
-import mmap
 import os
-import re
 import select
 import socket
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import can
 from can.typechecking import CanFilters
 
 from rths_common.link import hostbus_frame as frame
-from rths_common.link.hostbus_channel import (channel_directory, default_root, pid_alive,
-                                             private_directory)
+from rths_common.link.hostbus_channel import (MEMBER_NAME, channel_directory, default_root, member_name,
+                                             open_generation, private_directory, remove_if_stale)
 
 log = logging.getLogger(__name__)
 _BUS_LOG = logging.getLogger("can.bus")  # where can.BusABC.recv logs each received frame
 
-GENERATION_FILE = "generation"
-SOCKET_SUFFIX = ".sock"
-_MEMBER_NAME = re.compile(r"(\d+)-[0-9a-f]{8}\.sock")
 MAX_SOCKET_PATH = 107  # sun_path holds 108 bytes with the terminating NUL
 _RECV_SIZE = frame.MAX_RECORD + 1  # one more: a longer (cut) record shows as too long
 _GONE = (errno.EPIPE, errno.ECONNRESET, errno.ENOTCONN, errno.ECONNREFUSED)
@@ -109,7 +103,7 @@ class HostBus(can.BusABC):
         self.stats = HostBusStats()
         self._fd = bool(fd)
         self._sender_id = int.from_bytes(os.urandom(4), "little") or 1
-        self._name = f"{os.getpid()}-{self._sender_id:08x}{SOCKET_SUFFIX}"
+        self._name = member_name(os.getpid(), self._sender_id)
         self._path = str(self.directory / self._name)
         if len(os.fsencode(self._path)) > MAX_SOCKET_PATH:
             raise can.CanInitializationError(
@@ -129,7 +123,7 @@ class HostBus(can.BusABC):
         self._direct: socket.socket | None = None  # the only member, read without a poll by the next drain
         self._accept_failed = False
         self._buf = bytearray(_RECV_SIZE)
-        self._gen_fd, self._gen_map = self._open_generation()
+        self._gen_fd, self._gen_map = open_generation(self.directory)
         self._listen = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             self._join()
@@ -148,20 +142,6 @@ class HostBus(can.BusABC):
 
     # -- membership -----------------------------------------------------------------------------------
 
-    def _open_generation(self) -> tuple[int, mmap.mmap]:
-        path = self.directory / GENERATION_FILE
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
-        except OSError as err:
-            raise can.CanInitializationError(f"hostbus: cannot open {path}: {err.strerror or err}") from err
-        try:
-            if os.fstat(fd).st_size < 8:
-                os.ftruncate(fd, 8)
-            return fd, mmap.mmap(fd, 8)
-        except (OSError, ValueError) as err:
-            os.close(fd)
-            raise can.CanInitializationError(f"hostbus: cannot map {path}: {err}") from err
-
     def _join(self) -> None:
         """Bind, listen, and connect to every member present, all under the channel's lock."""
         fcntl.flock(self._gen_fd, fcntl.LOCK_EX)
@@ -176,7 +156,7 @@ class HostBus(can.BusABC):
             self._gen_seen = self._gen_map[0:8]
             try:
                 names = [e.name for e in os.scandir(self.directory)
-                         if e.name != self._name and _MEMBER_NAME.fullmatch(e.name)]
+                         if e.name != self._name and MEMBER_NAME.fullmatch(e.name)]
             except OSError as err:
                 raise can.CanInitializationError(
                     f"hostbus: cannot list {self.directory}: {err.strerror or err}") from err
@@ -196,21 +176,10 @@ class HostBus(can.BusABC):
         except OSError as err:
             sock.close()
             if err.errno == errno.ECONNREFUSED:
-                self._remove_if_stale(name)
+                remove_if_stale(self.directory, name)
             elif err.errno != errno.ENOENT:
                 log.warning("hostbus: cannot reach the member %s: %s", path, err)
             return None
-
-    def _remove_if_stale(self, name: str) -> None:
-        """Remove a socket file nobody listens on, once the process that made it is gone."""
-        m = _MEMBER_NAME.fullmatch(name)
-        if m is None or pid_alive(int(m.group(1))):
-            return
-        try:
-            os.unlink(self.directory / name)
-            log.info("hostbus: removed the stale socket %s", self.directory / name)
-        except OSError:
-            pass
 
     def _accept(self) -> None:
         """Take the connections of members that joined since the last look."""

@@ -1,4 +1,5 @@
-"""Where a host bus channel lives and who may use it (see docs/hostbus.md).
+"""Where a host bus channel lives, who may use it, and its files: the members' sockets and the shared
+``generation`` word that tells members a new one joined (see docs/hostbus.md).
 
 A name means ``$XDG_RUNTIME_DIR/rths-hostbus/<name>``, else ``<tmp>/rths-hostbus-<uid>/<name>``; an
 absolute path is used as it is. Directories are created with mode 0700 and refused if they are not
@@ -7,6 +8,8 @@ Errors are :class:`can.CanInitializationError` naming the path (python-can's con
 """
 from __future__ import annotations
 
+import logging
+import mmap
 import os
 import re
 import stat
@@ -16,7 +19,12 @@ from typing import Any
 
 import can
 
+log = logging.getLogger(__name__)
+
 _CHANNEL_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+GENERATION_FILE = "generation"
+SOCKET_SUFFIX = ".sock"
+MEMBER_NAME = re.compile(r"(\d+)-[0-9a-f]{8}\.sock")  # <pid>-<sender id>.sock
 
 
 def default_root() -> Path:
@@ -73,3 +81,36 @@ def pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def member_name(pid: int, sender_id: int) -> str:
+    """The socket file name of a member: its process and its 32-bit sender id."""
+    return f"{pid}-{sender_id:08x}{SOCKET_SUFFIX}"
+
+
+def open_generation(directory: Path) -> tuple[int, mmap.mmap]:
+    """The channel's 8-byte ``generation`` file, opened (created if need be) and mapped."""
+    path = directory / GENERATION_FILE
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    except OSError as err:
+        raise can.CanInitializationError(f"hostbus: cannot open {path}: {err.strerror or err}") from err
+    try:
+        if os.fstat(fd).st_size < 8:
+            os.ftruncate(fd, 8)
+        return fd, mmap.mmap(fd, 8)
+    except (OSError, ValueError) as err:
+        os.close(fd)
+        raise can.CanInitializationError(f"hostbus: cannot map {path}: {err}") from err
+
+
+def remove_if_stale(directory: Path, name: str) -> None:
+    """Remove a member's socket file nobody listens on, once the process that made it is gone."""
+    m = MEMBER_NAME.fullmatch(name)
+    if m is None or pid_alive(int(m.group(1))):
+        return
+    try:
+        os.unlink(directory / name)
+        log.info("hostbus: removed the stale socket %s", directory / name)
+    except OSError:
+        pass
