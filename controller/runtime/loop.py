@@ -30,27 +30,15 @@ from controller.compensation import create as create_compensator
 from controller.control.law import DIAGNOSTIC_KEYS as LAW_DIAGNOSTIC_KEYS, DisplacementLaw
 from controller.runtime.faultinject import CycleInjector, faults_from_tables
 from rths_common.link import codec
-from rths_common.link.values import ControlRequest, Fault, RigState
+from controller.runtime.loop_idle import IdlePhases
+from controller.runtime.rig_values import FAULT_NAMES, RIG_FAULT, RIG_STATE_NAMES
 from controller.runtime.telemetry import RunFolder
 from controller.config.testdef import TestConfig
 from controller.runtime.timing import DeadlineClock
 
 log = logging.getLogger(__name__)
 
-# The protocol's values as plain ints (the cycle compares them), from the DBC's value tables.
-RIG_OFF, RIG_ARMED, RIG_RUNNING, RIG_FAULT = (
-    int(s) for s in (RigState.OFF, RigState.ARMED, RigState.RUNNING, RigState.FAULT))
-RIG_STATE_NAMES = {**{int(s): s.name for s in RigState}, -1: "UNKNOWN"}
-REQ_ARM, REQ_RUN, REQ_HOLD, REQ_STOP, REQ_RESET = (
-    int(r) for r in (ControlRequest.ARM, ControlRequest.RUN, ControlRequest.HOLD, ControlRequest.STOP,
-                     ControlRequest.RESET_FAULTS))
-FAULT_NAMES = {int(f): f.name for f in Fault if f != Fault.NONE}  # no fault: None in the results
 BAD_FEEDBACK = frozenset((codec.CRC_ERROR, codec.COUNTER_REPEAT, codec.WRONG_LENGTH, codec.OUT_OF_RANGE))
-# Lockstep wait for the reply to a null command (idle, arming, release after the end or an abort).
-# Short: a rig that is not there yet, or is gone, must not hold up the next heartbeat (the test's own
-# wait, feedback_timeout_s * 200, made a controller started before its rig wait 20 s, and an abort
-# after the rig died wait 40 x 20 s in _release). A missed reply here only skips to the next command.
-NULL_ECHO_TIMEOUT_S = 0.1
 # A run that stalls this often has more to say than its stall events: the rest are only counted.
 MAX_STALL_EVENTS = 1000
 
@@ -114,7 +102,7 @@ def _cosine_ramp(start_m: float, end_m: float, j: int, n: int) -> float:
     return start_m + (end_m - start_m) * s
 
 
-class ControlLoop:
+class ControlLoop(IdlePhases):
     """Runs one test on an open bus and writes it into a run folder."""
 
     def __init__(self, bus: can.BusABC, link: codec.Link, cfg: TestConfig, source: TargetSource,
@@ -285,29 +273,6 @@ class ControlLoop:
             events=self._events, stalls=self.stalls, missed_cycles=self._missed_ticks,
             injection=self._inject.summary() if self._inject is not None else None)
 
-    def dry_run(self, duration_s: float) -> dict[str, Any]:
-        """Check the whole chain without arming the rig: null commands only (the valve stays at null
-        whatever the rig's state), for ``duration_s``; returns what was seen."""
-        t0 = time.monotonic()
-        verdict = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None,
-                                    self.cfg.safety.arm_timeout_s, None, "answer (no RIG_Feedback/RIG_Status)")
-        answered_s = time.monotonic() - t0
-        sent_before = self.link.stats.sent["RTHS_Command"]
-        fb_before = self.link.stats.per_message["RIG_Feedback"][codec.VALID]
-        if verdict is None:
-            end = time.monotonic() + duration_s
-            self._idle_cycles(lambda: time.monotonic() >= end, duration_s + 5.0, None, "keep answering")
-        sent = self.link.stats.sent["RTHS_Command"] - sent_before
-        fb = self.link.stats.per_message["RIG_Feedback"][codec.VALID] - fb_before
-        return {"ok": verdict is None and fb >= 0.99 * sent and self.rig_state != RIG_FAULT,
-                "problem": verdict.detail if verdict else None,
-                "rig_answered_after_s": answered_s if verdict is None else None,
-                "rig_state": RIG_STATE_NAMES.get(self.rig_state, str(self.rig_state)),
-                "rig_first_fault": FAULT_NAMES.get(self.rig_first_fault),
-                "commands_sent": sent, "feedback_valid": fb,
-                "measured_disp_m": self.fb_disp_m, "measured_force_n": self.fb_force_n,
-                "hydraulics": dict(self.hydraulics), "frames": self.link.stats.as_dict()}
-
     def _cycle_io(self, valve_v: float, active: bool, echo_timeout_s: float | None = None) -> None:
         """Send this cycle's command; in lockstep also wait for its reply (``echo_timeout_s``, default
         ``feedback_timeout_s * 200`` of wall time: a lockstep rig may be slow)."""
@@ -317,55 +282,6 @@ class ControlLoop:
             self.fb_new = False
             self._wait_echo(self.cfg.safety.feedback_timeout_s * 200 if echo_timeout_s is None
                             else echo_timeout_s)
-
-    def _idle_cycles(self, until: Callable[[], bool], timeout_s: float, request: int | None,
-                     what: str) -> sf.Verdict | None:
-        """Send null commands each period (the rig watchdog's heartbeat) until ``until()``."""
-        clock = DeadlineClock(self.dt_s)
-        clock.start()
-        deadline = time.monotonic() + timeout_s
-        last_req = 0.0
-        while not until():
-            if self.stop is not None and self.stop.is_set():
-                return sf.Verdict(sf.STOP, "interrupted", f"operator interrupt while {what}")
-            if time.monotonic() > deadline:
-                return sf.Verdict(sf.STOP, "rig_not_ready",
-                                  f"rig did not {what} within {timeout_s:g} s (rig state "
-                                  f"{RIG_STATE_NAMES.get(self.rig_state, self.rig_state)})")
-            if request is not None and time.monotonic() - last_req > 0.05:
-                self._send("RTHS_Control", {"control_request": request})
-                last_req = time.monotonic()
-            if not self.lockstep:
-                self._drain()
-            self._cycle_io(0.0, active=False, echo_timeout_s=NULL_ECHO_TIMEOUT_S)
-            if not self.lockstep:
-                clock.wait()
-            if self.rig_state == RIG_FAULT and request != REQ_RESET and not (request is None and self.reset_rig):
-                return sf.Verdict(sf.STOP, "rig_fault",
-                                  f"rig is in FAULT ({FAULT_NAMES.get(self.rig_first_fault)}) "
-                                  f"while {what}; reset the rig first (rths run --reset-rig)")
-        return None
-
-    def _connect_and_arm(self) -> sf.Verdict | None:
-        t = self.cfg.safety.arm_timeout_s
-        v = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None, t,
-                              None, "answer (no RIG_Feedback/RIG_Status)")
-        if v is not None:
-            return v
-        if self.rig_state == RIG_FAULT and self.reset_rig:
-            v = self._idle_cycles(lambda: self.rig_state == RIG_OFF, t, REQ_RESET, "reset its fault")
-            if v is not None:
-                return v
-        if self.rig_state == RIG_RUNNING:  # left running by someone else: bring it to ARMED first
-            v = self._idle_cycles(lambda: self.rig_state == RIG_ARMED, t, REQ_HOLD, "hold")
-            if v is not None:
-                return v
-        if self.rig_state == RIG_OFF:
-            v = self._idle_cycles(lambda: self.rig_state == RIG_ARMED, t, REQ_ARM, "arm")
-            if v is not None:
-                return v
-        self._set_state(sf.ARMED)
-        return self._idle_cycles(lambda: self.rig_state == RIG_RUNNING, t, REQ_RUN, "start running")
 
     def _run_phases(self) -> tuple[sf.Verdict | None, tuple[int, int]]:
         c = self.cfg.safety
@@ -512,43 +428,3 @@ class ControlLoop:
         self.cycle = cycle + 1
 
     # ----------------------------------------------------------------- endings
-    def _finish(self) -> None:
-        self._set_state(sf.DONE)
-        self._release(REQ_HOLD)
-        self._release(REQ_STOP)
-
-    def _abort(self, verdict: sf.Verdict) -> None:
-        log.error("ABORT: %s", verdict.detail or verdict.reason)
-        self._set_state(sf.ABORT, reason=verdict.reason, detail=verdict.detail)
-        alive = self.fb_ns is not None and (time.perf_counter_ns() - self.fb_ns) * 1e-9 < 0.05
-        if alive and verdict.reason not in ("rig_fault", "feedback_timeout", "non_finite") \
-                and math.isfinite(self.fb_disp_m):
-            # graded stop: hold the current position under control, then valve null
-            hold_at = self.fb_disp_m
-            clock = DeadlineClock(self.dt_s)
-            clock.start()
-            for _ in range(int(round(self.cfg.safety.hold_s / self.dt_s))):
-                if not self.lockstep:
-                    self._drain()
-                    clock.wait()
-                x = self.fb_disp_m
-                valve = self.law.step(hold_at, x, self.fb_force_n) if math.isfinite(x) else 0.0
-                self._cycle_io(valve, active=True)
-        self._release(REQ_HOLD)
-        self._release(REQ_STOP)
-
-    def _release(self, request: int) -> None:
-        """Valve null and a rig request, a few periods of null commands so the rig sees both."""
-        clock = DeadlineClock(self.dt_s)
-        clock.start()
-        for i in range(20):
-            if i % 5 == 0:
-                self._send("RTHS_Control", {"control_request": request})
-            if not self.lockstep:
-                self._drain()
-            try:
-                self._cycle_io(0.0, active=False, echo_timeout_s=NULL_ECHO_TIMEOUT_S)
-            except Exception:  # noqa: BLE001 - a dead bus must not stop the shutdown sequence
-                break
-            if not self.lockstep:
-                clock.wait()

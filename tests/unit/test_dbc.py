@@ -140,9 +140,9 @@ def test_readme_protocol_table_matches_dbc(db):
 
 def test_the_protocol_enums_are_the_dbc_value_tables():
     """The enums both programs use equal the DBC's VAL_ tables as a second parser reads them, and the
-    plain-int constants of the controller's loop and the rig node are those enums' values."""
+    plain-int constants of the controller (runtime/rig_values.py) and the rig node are those enums' values."""
     canmatrix_formats = pytest.importorskip("canmatrix.formats")
-    from controller.runtime import loop
+    from controller.runtime import rig_values as loop  # the controller's plain-int view
     from rig_sim import node, states
     from rths_common.link import values
 

@@ -1,0 +1,143 @@
+"""The loop's cycles that carry no test: null-command heartbeats until the rig answers, arming, the dry
+run of ``rths check``, and the endings (DONE, or ABORT with its graded stop) that release the rig.
+
+A mixin of :class:`controller.runtime.loop.ControlLoop` (it uses the loop's bus, link, clocks and
+state), kept apart from the test's own cycle, which is in ``loop.py``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any, Callable
+
+from controller.runtime import safety as sf
+from controller.runtime.rig_values import (FAULT_NAMES, REQ_ARM, REQ_HOLD, REQ_RESET, REQ_RUN, REQ_STOP,
+                                           RIG_ARMED, RIG_FAULT, RIG_OFF, RIG_RUNNING, RIG_STATE_NAMES)
+from controller.runtime.timing import DeadlineClock
+from rths_common.link import codec
+
+log = logging.getLogger("controller.runtime.loop")  # the loop's log: quiet_runs and users filter it
+
+# Lockstep wait for the reply to a null command (idle, arming, release after the end or an abort).
+# Short: a rig that is not there yet, or is gone, must not hold up the next heartbeat (the test's own
+# wait, feedback_timeout_s * 200, made a controller started before its rig wait 20 s, and an abort
+# after the rig died wait 40 x 20 s in _release). A missed reply here only skips to the next command.
+NULL_ECHO_TIMEOUT_S = 0.1
+
+
+class IdlePhases:
+    """Heartbeats, arming, dry run and the endings (mixed into ControlLoop)."""
+
+    def dry_run(self, duration_s: float) -> dict[str, Any]:
+        """Check the whole chain without arming the rig: null commands only (the valve stays at null
+        whatever the rig's state), for ``duration_s``; returns what was seen."""
+        t0 = time.monotonic()
+        verdict = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None,
+                                    self.cfg.safety.arm_timeout_s, None, "answer (no RIG_Feedback/RIG_Status)")
+        answered_s = time.monotonic() - t0
+        sent_before = self.link.stats.sent["RTHS_Command"]
+        fb_before = self.link.stats.per_message["RIG_Feedback"][codec.VALID]
+        if verdict is None:
+            end = time.monotonic() + duration_s
+            self._idle_cycles(lambda: time.monotonic() >= end, duration_s + 5.0, None, "keep answering")
+        sent = self.link.stats.sent["RTHS_Command"] - sent_before
+        fb = self.link.stats.per_message["RIG_Feedback"][codec.VALID] - fb_before
+        return {"ok": verdict is None and fb >= 0.99 * sent and self.rig_state != RIG_FAULT,
+                "problem": verdict.detail if verdict else None,
+                "rig_answered_after_s": answered_s if verdict is None else None,
+                "rig_state": RIG_STATE_NAMES.get(self.rig_state, str(self.rig_state)),
+                "rig_first_fault": FAULT_NAMES.get(self.rig_first_fault),
+                "commands_sent": sent, "feedback_valid": fb,
+                "measured_disp_m": self.fb_disp_m, "measured_force_n": self.fb_force_n,
+                "hydraulics": dict(self.hydraulics), "frames": self.link.stats.as_dict()}
+
+    def _idle_cycles(self, until: Callable[[], bool], timeout_s: float, request: int | None,
+                     what: str) -> sf.Verdict | None:
+        """Send null commands each period (the rig watchdog's heartbeat) until ``until()``."""
+        clock = DeadlineClock(self.dt_s)
+        clock.start()
+        deadline = time.monotonic() + timeout_s
+        last_req = 0.0
+        while not until():
+            if self.stop is not None and self.stop.is_set():
+                return sf.Verdict(sf.STOP, "interrupted", f"operator interrupt while {what}")
+            if time.monotonic() > deadline:
+                return sf.Verdict(sf.STOP, "rig_not_ready",
+                                  f"rig did not {what} within {timeout_s:g} s (rig state "
+                                  f"{RIG_STATE_NAMES.get(self.rig_state, self.rig_state)})")
+            if request is not None and time.monotonic() - last_req > 0.05:
+                self._send("RTHS_Control", {"control_request": request})
+                last_req = time.monotonic()
+            if not self.lockstep:
+                self._drain()
+            self._cycle_io(0.0, active=False, echo_timeout_s=NULL_ECHO_TIMEOUT_S)
+            if not self.lockstep:
+                clock.wait()
+            if self.rig_state == RIG_FAULT and request != REQ_RESET and not (request is None and self.reset_rig):
+                return sf.Verdict(sf.STOP, "rig_fault",
+                                  f"rig is in FAULT ({FAULT_NAMES.get(self.rig_first_fault)}) "
+                                  f"while {what}; reset the rig first (rths run --reset-rig)")
+        return None
+
+    def _connect_and_arm(self) -> sf.Verdict | None:
+        t = self.cfg.safety.arm_timeout_s
+        v = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None, t,
+                              None, "answer (no RIG_Feedback/RIG_Status)")
+        if v is not None:
+            return v
+        if self.rig_state == RIG_FAULT and self.reset_rig:
+            v = self._idle_cycles(lambda: self.rig_state == RIG_OFF, t, REQ_RESET, "reset its fault")
+            if v is not None:
+                return v
+        if self.rig_state == RIG_RUNNING:  # left running by someone else: bring it to ARMED first
+            v = self._idle_cycles(lambda: self.rig_state == RIG_ARMED, t, REQ_HOLD, "hold")
+            if v is not None:
+                return v
+        if self.rig_state == RIG_OFF:
+            v = self._idle_cycles(lambda: self.rig_state == RIG_ARMED, t, REQ_ARM, "arm")
+            if v is not None:
+                return v
+        self._set_state(sf.ARMED)
+        return self._idle_cycles(lambda: self.rig_state == RIG_RUNNING, t, REQ_RUN, "start running")
+
+    def _finish(self) -> None:
+        self._set_state(sf.DONE)
+        self._release(REQ_HOLD)
+        self._release(REQ_STOP)
+
+    def _abort(self, verdict: sf.Verdict) -> None:
+        log.error("ABORT: %s", verdict.detail or verdict.reason)
+        self._set_state(sf.ABORT, reason=verdict.reason, detail=verdict.detail)
+        alive = self.fb_ns is not None and (time.perf_counter_ns() - self.fb_ns) * 1e-9 < 0.05
+        if alive and verdict.reason not in ("rig_fault", "feedback_timeout", "non_finite") \
+                and math.isfinite(self.fb_disp_m):
+            # graded stop: hold the current position under control, then valve null
+            hold_at = self.fb_disp_m
+            clock = DeadlineClock(self.dt_s)
+            clock.start()
+            for _ in range(int(round(self.cfg.safety.hold_s / self.dt_s))):
+                if not self.lockstep:
+                    self._drain()
+                    clock.wait()
+                x = self.fb_disp_m
+                valve = self.law.step(hold_at, x, self.fb_force_n) if math.isfinite(x) else 0.0
+                self._cycle_io(valve, active=True)
+        self._release(REQ_HOLD)
+        self._release(REQ_STOP)
+
+    def _release(self, request: int) -> None:
+        """Valve null and a rig request, a few periods of null commands so the rig sees both."""
+        clock = DeadlineClock(self.dt_s)
+        clock.start()
+        for i in range(20):
+            if i % 5 == 0:
+                self._send("RTHS_Control", {"control_request": request})
+            if not self.lockstep:
+                self._drain()
+            try:
+                self._cycle_io(0.0, active=False, echo_timeout_s=NULL_ECHO_TIMEOUT_S)
+            except Exception:  # noqa: BLE001 - a dead bus must not stop the shutdown sequence
+                break
+            if not self.lockstep:
+                clock.wait()
