@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controller.reports.numbers import fmt_number
+
 __all__ = ["BENCHMARK_SCENARIO", "run_benchmark", "benchmark_markdown", "perturbed_rig_toml"]
 
 BENCHMARK_SCENARIO = "hybrid_benchmark_elcentro40.toml"

@@ -19,7 +19,6 @@ and for the run: stalls, deadlines they skipped, the fraction of RUNNING cycles 
 """
 from __future__ import annotations
 
-import math
 from typing import Any, Iterable, Mapping
 
 import numpy as np
