@@ -80,7 +80,8 @@ def report_summary(report) -> dict:
         "catch_up_clipped": report.catch_up_clipped, "max_lag_s": report.max_lag_s,
         "max_lag_at_s": report.max_lag_at_s,
         "cpu_time_s": report.cpu_time_s, "bus_load": report.bus_load,
-        "bus_load_peak_1s": report.bus_load_peak_1s, "bus_load_1s": report.bus_load_1s, "watchdog_silence_s": report.watchdog_silence_s,
+        "bus_load_peak_1s": report.bus_load_peak_1s, "bus_load_1s": report.bus_load_1s,
+        "watchdog_silence_s": report.watchdog_silence_s,
         "valve_current_a": report.valve_current_a, "spool_norm": report.spool_norm,
         "faults_injected": report.faults_injected, "valve_holds": report.valve_holds,
         "valve_holds_waived": report.valve_holds_waived,
@@ -92,11 +93,11 @@ def report_summary(report) -> dict:
 def cmd_run(args: argparse.Namespace) -> int:
     import threading
 
-    from rths_common.link import bus as busmod
-    from rths_common.link.codec import Link, load_database
     from rig_sim.faults import FaultPlan
     from rig_sim.node import RigNode
     from rig_sim.plant import build_plant
+    from rths_common.link import bus as busmod
+    from rths_common.link.codec import Link, load_database
 
     # Everything the user can get wrong is checked before the bus is opened: nothing starts on error.
     if not args.rate > 0:

@@ -12,14 +12,14 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from rths_common import tomlconfig
-from rths_common.errors import ConfigError
-from rths_common.tomlconfig import param
 from rig_sim.components.cylinder import CylinderParams
 from rig_sim.components.servo_valve import ServoValveParams
 from rig_sim.components.specimen import SpecimenParams
 from rig_sim.components.transducer import LoadCellParams, TransducerParams
 from rig_sim.components.ui_converter import UIConverterParams
+from rths_common import tomlconfig
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 DEFAULT_RIG_PATH = DATA_DIR / "default_rig.toml"

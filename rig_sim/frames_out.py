@@ -7,14 +7,30 @@ kept apart because it is one job: turning the rig's state into frames on the bus
 from __future__ import annotations
 
 import heapq
+import itertools
 import logging
 import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import can
 
+if TYPE_CHECKING:
+    from rig_sim.faults import FaultPlan
+    from rig_sim.node_settings import NodeReport, NodeSettings
+    from rig_sim.wire_time import BusLoadMeter, EmulatedWire
+from rig_sim.states import (
+    F_COMMAND_E2E,
+    F_FORCE,
+    F_INTERNAL,
+    F_LOCKSTEP,
+    F_SENSOR,
+    F_STOP,
+    F_STROKE,
+    F_SUPPLY,
+    F_WATCHDOG,
+)
 from rths_common.link import codec
-from rig_sim.states import (F_COMMAND_E2E, F_FORCE, F_INTERNAL, F_LOCKSTEP, F_SENSOR, F_STOP, F_STROKE,
-                            F_SUPPLY, F_WATCHDOG)
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +45,36 @@ _NS = 1_000_000_000
 
 class FramesOut:
     """Frames out (mixed into RigNode)."""
+
+    if TYPE_CHECKING:  # what this mixin uses of RigNode (set and defined there)
+        bus: can.BusABC
+        link: codec.Link
+        plant: Any
+        s: NodeSettings
+        faults: FaultPlan
+        report: NodeReport
+        state: int
+        first_fault: int
+        fault_bits: set[int]
+        sim_time_s: float
+        _now_ns: Callable[[], int]
+        _lockstep: bool
+        _rig_ns: int
+        _wall0_ns: int
+        _wire: EmulatedWire | None
+        _load: BusLoadMeter
+        _status_period_ns: int
+        _hyd_period_ns: int
+        _next_status_ns: int
+        _next_hyd_ns: int
+        _status_dirty: bool
+        _frozen_counter: int | None
+        _stuck_disp: float | None
+        _outbox: list[tuple[int, int, can.Message]]
+        _fifo_due: dict[int, int]
+        _seq: itertools.count[int]
+
+        def _sched_ns(self) -> int: ...
 
     def _send_feedback(self, echo: int) -> None:
         smp = self.plant.sample()

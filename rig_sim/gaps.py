@@ -15,13 +15,34 @@ docs/rig_node.md ("Valve hold", "Lockstep tick gaps") and docs/ride_through.md.
 """
 from __future__ import annotations
 
-from rig_sim.states import ARMED, F_WATCHDOG, FAULT, RUNNING
+from typing import TYPE_CHECKING
+
+from rig_sim.states import ARMED, F_WATCHDOG, RUNNING
 
 _NS = 1_000_000_000
 
 
 class GapHandling:
     """Valve hold and tick gaps (mixed into RigNode)."""
+
+    if TYPE_CHECKING:  # what this mixin uses of RigNode (set and defined there)
+        from rig_sim.node_settings import NodeReport
+
+        report: NodeReport
+        state: int
+        valve_v: float
+        _lockstep: bool
+        _rig_ns: int
+        _t0_ns: int
+        _period_ns: int
+        _hold_ns: int
+        _watchdog_ns: int
+        _max_gap: int
+        _last_cmd_ns: int | None
+        _last_tick: int | None
+
+        def _fault(self, code: int) -> None: ...
+        def _advance(self, duration_s: float) -> None: ...
 
     def _hold_due_s(self) -> float | None:
         """Real time: the rig time at which the valve hold nulls the held command (None: not pending)."""

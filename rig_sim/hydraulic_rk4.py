@@ -48,9 +48,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from rig_sim.components.specimen import BoucWenSpecimen, StiffnessStepSpecimen
 from rths_common import jit
 from rths_common.errors import ConfigError
-from rig_sim.components.specimen import BoucWenSpecimen, StiffnessStepSpecimen
 
 # Orifice flows (ServoValve.flows) at spool position {xv} and chamber pressures {pa}, {pb}.
 _FLOWS = """\

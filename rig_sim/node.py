@@ -41,15 +41,28 @@ from typing import Any
 
 import can
 
+from rig_sim.faults import FaultPlan
+from rig_sim.frames_out import FramesOut
+from rig_sim.gaps import GapHandling
+from rig_sim.node_settings import NodeReport, NodeSettings
+from rig_sim.states import (  # noqa: F401
+    ARMED,
+    F_COMMAND_E2E,
+    F_FORCE,
+    F_INTERNAL,
+    F_LOCKSTEP,
+    F_SENSOR,
+    F_STOP,
+    F_STROKE,
+    F_SUPPLY,
+    F_WATCHDOG,
+    FAULT,
+    OFF,
+    RUNNING,
+)
+from rig_sim.wire_time import BusLoadMeter, EmulatedWire
 from rths_common.link import codec
 from rths_common.link.values import CommandMode, ControlRequest, Fault, RigState
-from rig_sim.faults import FaultPlan
-from rig_sim.gaps import GapHandling
-from rig_sim.frames_out import FramesOut
-from rig_sim.node_settings import NodeReport, NodeSettings
-from rig_sim.wire_time import BusLoadMeter, EmulatedWire
-from rig_sim.states import (ARMED, F_COMMAND_E2E, F_FORCE, F_INTERNAL, F_LOCKSTEP, F_SENSOR, F_STOP,  # noqa: F401
-                            F_STROKE, F_SUPPLY, F_WATCHDOG, FAULT, OFF, RUNNING)
 
 log = logging.getLogger(__name__)
 
@@ -229,8 +242,9 @@ class RigNode(GapHandling, FramesOut):
             due.append(hyd_due)
         if self._outbox:
             due.append(self._outbox[0][0])
-        if self._wire:
-            due.append(self._wire.next_done_ns())
+        done_ns = self._wire.next_done_ns() if self._wire is not None else None
+        if done_ns is not None:
+            due.append(done_ns)
         if self.state in (ARMED, RUNNING) and self._last_cmd_ns is not None:
             due.append(self._last_cmd_ns + int(self.s.watchdog_timeout_s * _NS) + 1)
             if self._hold_waiting:  # the valve hold's verdict by deadline

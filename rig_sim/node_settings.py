@@ -70,8 +70,8 @@ class NodeReport:
     command silence the watchdog measured when it tripped. ``valve_current_a`` / ``spool_norm`` are the
     valve's state at exit (0 at null). ``valve_holds`` counts the times the valve hold nulled a held
     command, ``valve_holds_waived`` (real time) the silences it let pass because the next command's
-    tick showed a late delivery, not a controller stall; ``tick_gaps`` the lockstep commands that advanced more than one period, ``max_tick_gap``
-    the largest such gap in periods.
+    tick showed a late delivery, not a controller stall; ``tick_gaps`` the lockstep commands that
+    advanced more than one period, ``max_tick_gap`` the largest such gap in periods.
     """
 
     state: str = "OFF"

@@ -254,7 +254,8 @@ def _chirp_frf(config: RigConfig, kp: float, freqs_hz: Sequence[float] | None,
     ph = np.degrees(np.unwrap(np.angle(hi)))
     return FrfResult(freqs, np.abs(hi), ph, np.full(freqs.size, np.nan), -np.radians(ph) / (2 * np.pi * freqs),
                      float(kp), float(rate_hz), float(amplitude_m),
-                     overall_delay_xcorr_s=tracking_delay_s(y, r, 1.0 / rate_hz, max_delay_s=0.1)[0], profile=config.profile.name,
+                     overall_delay_xcorr_s=tracking_delay_s(y, r, 1.0 / rate_hz, max_delay_s=0.1)[0],
+                     profile=config.profile.name,
                      notes=(f"linear chirp {f0:g}-{f1:g} Hz over {duration:g} s, Welch H1 estimate",))
 
 

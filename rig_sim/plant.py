@@ -17,7 +17,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from rths_common.errors import ConfigError
 from rig_sim.components.cylinder import Cylinder
 from rig_sim.components.servo_valve import ServoValve
 from rig_sim.components.specimen import BoucWenSpecimen, StiffnessStepSpecimen, build_specimen
@@ -25,6 +24,7 @@ from rig_sim.components.transducer import displacement_chain, load_cell_chain
 from rig_sim.components.ui_converter import UIConverter
 from rig_sim.config import BenchmarkParams, RigConfig
 from rig_sim.hydraulic_rk4 import FusedIntegrator
+from rths_common.errors import ConfigError
 
 # Steps are counted as integers; a duration is converted with this tolerance so that 1e-3 s at
 # 1e-4 s gives exactly 10 steps despite binary rounding.

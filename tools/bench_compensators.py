@@ -20,7 +20,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.kits from a checkout
 
 from controller.compensation import REGISTRY, create  # noqa: E402
-from controller.reports.metrics import nrms_error_pct as j2_percent, tracking_delay_s  # noqa: E402
+from controller.reports.metrics import nrms_error_pct as j2_percent  # noqa: E402
+from controller.reports.metrics import tracking_delay_s
 from tests.kits.toy import ToyActuator, earthquake_like_target, simulate  # noqa: E402
 
 CASES = [("none", {}), ("osi", {}), ("osi", {"n_u": 3}), ("polynomial", {"order": 1}),

@@ -105,14 +105,14 @@ def one_run(tree: Path, cycles: int, rt: bool) -> dict:
     import numpy as np
 
     import controller
+    from controller.commands.runner import _diagnostic_keys, build_source
+    from controller.config.testdef import load_test
     from controller.runtime import safety as sf
+    from controller.runtime.loop import ControlLoop
+    from controller.runtime.telemetry import RunFolder
+    from controller.runtime.timing import DeadlineClock
     from rths_common.link.codec import Link
     from rths_common.link.hostbus import HostBus
-    from controller.runtime.loop import ControlLoop
-    from controller.commands.runner import _diagnostic_keys, build_source
-    from controller.runtime.telemetry import RunFolder
-    from controller.config.testdef import load_test
-    from controller.runtime.timing import DeadlineClock
     from rths_common.realtime import enter_realtime, leave_realtime
 
     assert Path(controller.__file__).resolve().is_relative_to(tree.resolve()), controller.__file__
@@ -202,20 +202,20 @@ def inproc(tree: Path, mode: str, cycles: int, timed: bool = False) -> None:
     sys.path.insert(0, str(tree))
     import math
 
+    from controller.commands.runner import _diagnostic_keys, build_source
+    from controller.config.testdef import load_test
     from controller.runtime import safety as sf
+    from controller.runtime.loop import ControlLoop
+    from controller.runtime.telemetry import RunFolder
     from rths_common.link import hostbus_frame
     from rths_common.link.codec import Link
     from rths_common.link.hostbus import HostBus
-    from controller.runtime.loop import ControlLoop
-    from controller.commands.runner import _diagnostic_keys, build_source
-    from controller.runtime.telemetry import RunFolder
-    from controller.config.testdef import load_test
 
     cfg = load_test(tree / "controller" / "config" / "scenarios" / "hybrid_vrths_elcentro.toml")
     tmp = Path(tempfile.mkdtemp(prefix="rths-bench-iopath-"))
     peer = HostBus(channel=str(tmp / "bus"))
     bus = HostBus(channel=str(tmp / "bus"))
-    peer.members, bus.members  # accept each other
+    _ = peer.members, bus.members  # accept each other
     rig = Link("RIG")
 
     def records(name, values):

@@ -26,10 +26,10 @@ def main() -> None:
     ap.add_argument("--test", type=Path, default=DEFAULT_TEST, help="test whose per-cycle work is probed")
     args = ap.parse_args()
 
-    from controller.runtime import timing
     from controller.commands.machine import calibrate, calibration_line
     from controller.commands.machine_probe import run_probe
     from controller.config.testdef import load_test
+    from controller.runtime import timing
 
     print(calibration_line(calibrate()), flush=True)
     cfg = load_test(args.test)

@@ -34,11 +34,11 @@ def timed(fn, n: int) -> np.ndarray:
 def stages(n: int) -> dict[str, callable]:
     from controller.compensation import REGISTRY, create
     from controller.control.law import ControlConfig, DisplacementLaw
-    from rths_common.link.codec import Link
+    from controller.runtime.telemetry import RunFolder
     from controller.substructure.ground_motions import load_motion
     from controller.substructure.hybrid import HybridSubstructure
     from controller.substructure.models import vrths_benchmark_case
-    from controller.runtime.telemetry import RunFolder
+    from rths_common.link.codec import Link
     from rths_common.tomlconfig import from_mapping
 
     dt = 1e-3

@@ -31,8 +31,9 @@ out_of_range   protocol ID, correct CRC, one signal raw value        ``out_of_ra
 No kind can be classified ``valid``: the flooder never sends a frame a receiver could use (random
 bytes on a protocol ID would pass the 8-bit CRC one time in 256, so it does not send those).
 
-``--messages A,B`` limits them to the named messages. ``--targets rig`` limits the protocol-ID kinds to the frames the rig receives (RTHS_Command,
-RTHS_Control), ``controller`` to those the controller receives (RIG_*), ``both`` (default) to all five.
+``--messages A,B`` limits them to the named messages. ``--targets rig`` limits the protocol-ID kinds to
+the frames the rig receives (RTHS_Command, RTHS_Control), ``controller`` to those the controller receives
+(RIG_*), ``both`` (default) to all five.
 Stops after ``--count`` frames or ``--seconds`` s, whichever comes first, or on SIGINT/SIGTERM, and
 prints one JSON object: frames sent per kind and the expected class counts per receiving node
 (``expected.RIG``, ``expected.RTHS``), which a test compares with the receivers' counters.

@@ -23,9 +23,9 @@ sys.path.insert(0, str(ROOT))
 
 def run_case(scenario: str, overrides: dict, faults: list[str], bus_extra: dict, out: Path) -> dict:
     from controller.commands.demo import DEMO_RIG_WATCHDOG_S, DEMO_SAFETY, scenario_path
-    from rths_common.link import bus as busmod
     from controller.commands.runner import run_test
     from controller.config.testdef import load_test
+    from rths_common.link import bus as busmod
 
     path = scenario_path(scenario)
     cfg = load_test(path, {"output.report": False, "output.can_log": "none", "test.clock": "lockstep",

@@ -3,16 +3,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 from controller.cli import common
 from rths_common import cliutil
 
 
 def cmd_ping(args: argparse.Namespace) -> int:
+    from controller.commands.ping import ping, wait_for_rig
     from rths_common.errors import ConfigError
     from rths_common.link import bus as busmod
     from rths_common.link.codec import Link, load_database
-    from controller.commands.ping import ping, wait_for_rig
 
     if args.count < 1:
         raise ConfigError(f"expected --count >= 1, got {args.count}", source="command line", key="count")
@@ -56,9 +57,9 @@ def _check_machine(args: argparse.Namespace):
     """``rths check``: kernel facts, speed calibration and the probe of the test's per-cycle work."""
     from pathlib import Path
 
-    from rths_common.errors import ConfigError
     from controller.commands.machine_probe import machine_check
     from controller.config.testdef import load_test
+    from rths_common.errors import ConfigError
 
     if not 0 < args.probe_duration <= 600:
         raise ConfigError(f"expected 0 < --probe-duration <= 600 s, got {args.probe_duration:g}",
@@ -73,8 +74,9 @@ def _check_machine(args: argparse.Namespace):
             path = scenario_path(DEMO_CASES[-1].scenario)  # the demo's OSI case: the vRTHS partition
         cfg, base = load_test(path, {"test.rate_hz": args.rate}), path.resolve().parent
     if not args.json and not args.no_probe:
+        assert cfg is not None  # loaded above whenever there is a probe
         common.say(f"probing the per-cycle work of '{cfg.test.name}' at {args.rate:g} Hz for "
-             f"{args.probe_duration:g} s (nothing moves)")
+                   f"{args.probe_duration:g} s (nothing moves)")
     return machine_check(cfg, base, probe=not args.no_probe, duration_s=args.probe_duration,
                          realtime=not args.no_rt, cpu=args.cpu, calibrate=not args.no_calibration, dbc=args.dbc)
 
@@ -82,8 +84,8 @@ def _check_machine(args: argparse.Namespace):
 def cmd_check(args: argparse.Namespace) -> int:
     """Machine check, capability check of the interface, and (unless --no-rig) a dry run against the rig."""
     from controller.commands.buscheck import check_bus
-    from rths_common.link import bus as busmod
     from controller.commands.machine_verdict import CANNOT
+    from rths_common.link import bus as busmod
 
     common.no_rt_hub(args)
     machine = _check_machine(args)
@@ -98,7 +100,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     bus = busmod.open_bus(spec)
     try:
         chk = check_bus(spec, bus, rate_hz=args.rate, expected_bitrate=args.bitrate)
-        result = {"bus": spec.describe(), "interface_check": chk.as_dict()}
+        result: dict[str, Any] = {"bus": spec.describe(), "interface_check": chk.as_dict()}
         if not args.no_rig:
             result["dry_run"] = _dry_run(bus, args)
     finally:
@@ -135,11 +137,13 @@ def _dry_run(bus, args) -> dict:
     import tempfile
     from pathlib import Path
 
-    from rths_common import tomlconfig
-    from rths_common.link.codec import Link, load_database
+    import numpy as np
+
+    from controller.config.testdef import TestConfig
     from controller.runtime.loop import ArrayTarget, ControlLoop
     from controller.runtime.telemetry import RunFolder
-    from controller.config.testdef import TestConfig
+    from rths_common import tomlconfig
+    from rths_common.link.codec import Link, load_database
 
     data: dict = {}
     tomlconfig.set_dotted(data, "test.rate_hz", args.rate)
@@ -149,15 +153,15 @@ def _dry_run(bus, args) -> dict:
     with tempfile.TemporaryDirectory(prefix="rths_check_") as tmp:
         run = RunFolder(Path(tmp), [], 1000)
         try:
-            loop = ControlLoop(bus, Link("RTHS", load_database(args.dbc)), cfg, ArrayTarget([0.0]), run)
+            loop = ControlLoop(bus, Link("RTHS", load_database(args.dbc)), cfg, ArrayTarget(np.zeros(1)), run)
             return loop.dry_run(args.duration)
         finally:
             run.close()
 
 
 def cmd_motion(args: argparse.Namespace) -> int:
-    from rths_common.errors import ConfigError
     from controller.substructure.ground_motions import load_motion, summary
+    from rths_common.errors import ConfigError
 
     for name in ("scale", "time_scale"):
         value = getattr(args, name)

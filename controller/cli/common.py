@@ -51,13 +51,13 @@ def run_progress(args):
             return progress, bar.close
         t_last = [_time.monotonic()]
 
-        def progress(info: dict) -> None:
+        def progress_line(info: dict) -> None:
             now = _time.monotonic()
             if now - t_last[0] >= 10.0:
                 t_last[0] = now
                 say(f"  {label}: {info['state']} t = {info['t_s']:.1f} s")
 
-        return progress, lambda: None
+        return progress_line, lambda: None
 
     return factory
 

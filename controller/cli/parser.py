@@ -183,7 +183,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("scenario", metavar="SCENARIO.toml",
                    help="compare scenario (controller/config/scenarios/compare_*.toml)")
     p.add_argument("--compensators", metavar="A,B:K=V",
-                   help="comma-separated specs NAME[:KEY=VALUE...], e.g. none,osi,osi:k_lag=2,polynomial:order=1 (osi:k_lag=2 keeps the identification delay the sweep gives osi) "
+                   help="comma-separated specs NAME[:KEY=VALUE...], e.g. none,osi,osi:k_lag=2,polynomial:order=1 "
+                        "(osi:k_lag=2 keeps the identification delay the sweep gives osi) "
                         "(default: the scenario's list, else every registered compensator)")
     p.add_argument("--seeds", type=int, metavar="N", help="rig noise seeds 0..N-1 (default: the scenario's)")
     p.add_argument("--realtime", action="store_true",

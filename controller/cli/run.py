@@ -116,10 +116,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from controller.commands import sweep as sw
-    from rths_common import tomlconfig
-    from rths_common.errors import ConfigError
     from controller.commands.runner import run_test
     from controller.config.testdef import TestConfig, load_test
+    from rths_common import tomlconfig
+    from rths_common.errors import ConfigError
 
     settings = sw.SweepSettings(amplitude_m=args.amplitude_mm * 1e-3, f0_hz=args.f0, f1_hz=args.f1,
                                 duration_s=args.duration)
@@ -175,8 +175,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from rths_common.errors import ConfigError
     from controller.reports.report import build_report
+    from rths_common.errors import ConfigError
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "telemetry.schema.json").exists():

@@ -80,11 +80,11 @@ def run_benchmark(*, compensators: Sequence[str] | None = None, perturbed: int =
         Compensator name -> parameters replacing its defaults (e.g. ``{"polynomial":
         {"delay_s": 0.025}}``); checked before the first run.
     """
-    from controller.compensation import REGISTRY
     from controller.commands.demo import scenario_path
-    from rths_common.errors import ConfigError
     from controller.commands.runner import run_test
+    from controller.compensation import REGISTRY
     from controller.config.testdef import load_test
+    from rths_common.errors import ConfigError
 
     names = list(compensators) if compensators else list(REGISTRY)
     for n in names:
@@ -156,7 +156,8 @@ def run_benchmark(*, compensators: Sequence[str] | None = None, perturbed: int =
                 row.update({k: rths.get(k) for k in J_KEYS})
                 rows.append(row)
                 say(f"    {row['final_state']}: J1 {fmt_number(row['J1_ms'])} ms, J2 {fmt_number(row['J2_pct'])} % "
-                    f"(floor {fmt_number(row['J2_noise_floor_pct'])} %), J4 {fmt_number(row['J4_pct'])} %  [{wall:.1f} s]")
+                    f"(floor {fmt_number(row['J2_noise_floor_pct'])} %), J4 {fmt_number(row['J4_pct'])} %  "
+                    f"[{wall:.1f} s]")
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -45,8 +45,14 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from controller.config.compare_scenario import (CompareSection, CompensatorSpec, Scenario, default_specs,
-                                                load_scenario, parse_compensator_spec)
+from controller.config.compare_scenario import (
+    CompareSection,
+    CompensatorSpec,
+    Scenario,
+    default_specs,
+    load_scenario,
+    parse_compensator_spec,
+)
 from controller.reports.compare_report import compare_markdown, compare_plots, identified_summary, verdict_text
 from controller.reports.numbers import fmt_number, percentiles
 from rths_common.errors import ConfigError, RthsError

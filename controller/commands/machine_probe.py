@@ -24,12 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from rths_common import jit
 from controller.commands import machine as mc
 from controller.commands import machine_verdict as mv
 from controller.reports.numbers import percentiles
-from rths_common.errors import ConfigError
 from controller.runtime.timing import DeadlineClock
+from rths_common import jit
+from rths_common.errors import ConfigError
 from rths_common.realtime import enter_realtime, leave_realtime, not_requested
 
 __all__ = ["run_probe", "machine_check", "MachineCheck", "DEFAULT_PROBE_S"]
@@ -58,12 +58,13 @@ def run_probe(cfg, base_dir: Path | None = None, *, duration_s: float = DEFAULT_
     ``realtime`` asks for the loop's real-time setup (SCHED_FIFO, pinning to ``cpu`` or the
     controller's default CPU, mlockall, ...) for the probe and leaves it afterwards.
     """
-    from controller.compensation import create as create_compensator
-    from controller.control.law import DIAGNOSTIC_KEYS as LAW_KEYS, DisplacementLaw
-    from rths_common.link.codec import Link, load_database
     from controller.commands.runner import build_source
+    from controller.compensation import create as create_compensator
+    from controller.control.law import DIAGNOSTIC_KEYS as LAW_KEYS
+    from controller.control.law import DisplacementLaw
     from controller.runtime.safety import RUNNING, STATE_CODE, SafetyMonitor
     from controller.runtime.telemetry import RunFolder
+    from rths_common.link.codec import Link, load_database
 
     if not 0 < duration_s <= 600:
         raise ConfigError(f"expected 0 < probe duration <= 600 s, got {duration_s:g}", key="probe duration")

@@ -14,9 +14,9 @@ import can
 import numpy as np
 
 from controller.reports.numbers import percentiles
+from controller.runtime.timing import DeadlineClock
 from rths_common.errors import LinkTimeoutError
 from rths_common.link.codec import COUNTER_MODULO, Link
-from controller.runtime.timing import DeadlineClock
 
 
 @dataclass

@@ -14,8 +14,7 @@ from typing import Any, Mapping
 from controller.compensation.ats import AdaptiveTimeSeries
 from controller.compensation.base import Compensator
 from controller.compensation.inverse import AdaptiveInverseCompensation, InverseCompensation
-from controller.compensation.model_based import (ModelBasedFeedforward, fit_three_pole_model,
-                                                 three_pole_frf)
+from controller.compensation.model_based import ModelBasedFeedforward, fit_three_pole_model, three_pole_frf
 from controller.compensation.none import NoCompensation
 from controller.compensation.osi import OnlineSystemIdentification
 from controller.compensation.polynomial import PolynomialExtrapolation

@@ -63,8 +63,8 @@ def parse_compensator_spec(text: str) -> CompensatorSpec:
 
     Examples: ``osi``, ``osi:n_u=3:lambda=0.96``, ``polynomial:order=1``.
     """
-    from rths_common.cliutil import parse_key_values
     from controller.compensation import REGISTRY
+    from rths_common.cliutil import parse_key_values
 
     name, *items = [p.strip() for p in str(text).split(":")]
     if name not in REGISTRY:

@@ -44,11 +44,11 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from rths_common.errors import ConfigError
 from controller.substructure.ground_motions import ELCENTRO, GroundMotion, load_motion, transform
 from controller.substructure.hybrid import HybridSubstructure
 from controller.substructure.models import StructureConfig, build_model
 from controller.substructure.reference import ReferenceSolution
+from rths_common.errors import ConfigError
 from rths_common.tomlconfig import from_mapping, param
 
 __all__ = ["HybridConfig", "HybridSource", "build_hybrid_source", "hybrid_config_from_mapping",

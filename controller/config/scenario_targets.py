@@ -88,8 +88,8 @@ def sdof_record_samples(cfg: SdofRecordTarget, dt_s: float, *, base_dir: str | P
     ``max_duration_s`` if given, padded with ``pad_s`` of zeros, the SDOF response computed, scaled to
     ``peak_m`` and tapered.
     """
-    from controller.substructure.ground_motions import load_motion
     from controller.config.targets import apply_taper
+    from controller.substructure.ground_motions import load_motion
 
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise ConfigError(f"expected dt_s > 0 s, got {dt_s!r}", key="dt_s")

@@ -172,8 +172,8 @@ def load_test(path: str | Path, overrides: Mapping[str, Any] | None = None,
 def check_parts(cfg: TestConfig, source: str) -> None:
     """Build the target, the control law and the compensator once, so that their parameter errors
     name the test file and come before anything is opened or written."""
-    from controller.config import targets
     from controller.compensation import create
+    from controller.config import targets
     from controller.control.law import DisplacementLaw
 
     dt = 1.0 / cfg.test.rate_hz

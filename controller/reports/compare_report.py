@@ -97,7 +97,8 @@ def verdict_text(rows: Sequence[Mapping[str, Any]]) -> str:
             text += (f"; an anchor beats OSI: {a['compensator']} {a['J2_pct']:.2f} % < "
                      f"{o['compensator']} {o['J2_pct']:.2f} %")
         else:
-            text += f"; OSI ({o['compensator']}) beats every anchor (best anchor {a['compensator']} {a['J2_pct']:.2f} %)"
+            text += (f"; OSI ({o['compensator']}) beats every anchor "
+                     f"(best anchor {a['compensator']} {a['J2_pct']:.2f} %)")
     return text
 
 

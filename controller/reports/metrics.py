@@ -15,10 +15,14 @@ evaluation index FEI of Guo, Chen, Xu & Sanchez (Smart Mater. Struct. 2014).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
-from rths_common.delay import sample_pair as _pair, samples as _vec, tracking_delay_s
+from rths_common.delay import sample_pair as _pair
+from rths_common.delay import samples as _vec
+from rths_common.delay import tracking_delay_s
 
 __all__ = ["tracking_delay_s", "nrms_error_pct", "peak_error_pct", "loop_area",
            "j2_noise_floor_pct", "fei", "tracking_metrics", "rths_metrics"]
@@ -28,19 +32,19 @@ def _ratio_pct(num: float, den: float) -> float:
     return 100.0 * num / den if den > 0 else math.nan
 
 
-def nrms_error_pct(measured, target) -> float:
+def nrms_error_pct(measured: npt.ArrayLike, target: npt.ArrayLike) -> float:
     """``100·σ(x_m − x_t)/σ(x_t)`` (J2 form; std, not RMS, as the benchmark)."""
     m, t = _pair(measured, target)
     return _ratio_pct(float(np.std(m - t)), float(np.std(t)))
 
 
-def peak_error_pct(measured, target) -> float:
+def peak_error_pct(measured: npt.ArrayLike, target: npt.ArrayLike) -> float:
     """``100·max|x_m − x_t| / max|x_t|`` (J3 form)."""
     m, t = _pair(measured, target)
     return _ratio_pct(float(np.max(np.abs(m - t))), float(np.max(np.abs(t))))
 
 
-def loop_area(measured, target, dt_s: float) -> dict:
+def loop_area(measured: npt.ArrayLike, target: npt.ArrayLike, dt_s: float) -> dict[str, float]:
     """Phase-plane loop of measured vs target displacement (the seed's Fig. 6 picture).
 
     Returns
@@ -74,13 +78,13 @@ def loop_area(measured, target, dt_s: float) -> dict:
     }
 
 
-def j2_noise_floor_pct(noise_rms_m: float, target) -> float:
+def j2_noise_floor_pct(noise_rms_m: float, target: npt.ArrayLike) -> float:
     """The J2 a perfect actuator would score with measurement noise: ``100·σ_noise/σ(x_t)``."""
     t = _vec(target, "target")
     return _ratio_pct(float(noise_rms_m), float(np.std(t)))
 
 
-def fei(measured, target, dt_s: float) -> dict:
+def fei(measured: npt.ArrayLike, target: npt.ArrayLike, dt_s: float) -> dict[str, float]:
     """Frequency evaluation index (Guo, Chen, Xu & Sanchez, Smart Mater. Struct. 23 (2014)).
 
     Notes
@@ -107,7 +111,8 @@ def fei(measured, target, dt_s: float) -> dict:
             "delay_ms": -1e3 * phase / (2 * math.pi * f_eq) if f_eq > 0 else math.nan}
 
 
-def tracking_metrics(target, measured, dt_s: float, *, max_delay_s: float = 0.2) -> dict:
+def tracking_metrics(target: npt.ArrayLike, measured: npt.ArrayLike, dt_s: float, *,
+                     max_delay_s: float = 0.2) -> dict[str, Any]:
     """Actuator tracking: J1 (ms, uncapped), J2, J3 (%) and the phase-plane loop.
 
     Keys: ``J1_ms``, ``J1_at_search_limit``, ``J2_pct``, ``J3_pct``, ``loop_area`` (normalized, see
@@ -127,8 +132,8 @@ def tracking_metrics(target, measured, dt_s: float, *, max_delay_s: float = 0.2)
     }
 
 
-def rths_metrics(target, measured, dt_s: float, *, ref_floor1_m, num_disp_m, ref_disp_m,
-                 max_delay_s: float = 0.2) -> dict:
+def rths_metrics(target: npt.ArrayLike, measured: npt.ArrayLike, dt_s: float, *, ref_floor1_m: npt.ArrayLike,
+                 num_disp_m: npt.ArrayLike, ref_disp_m: npt.ArrayLike, max_delay_s: float = 0.2) -> dict[str, Any]:
     """The benchmark criteria J1–J9 (literature §1.5), generalised to N floors.
 
     Parameters

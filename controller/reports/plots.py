@@ -18,23 +18,30 @@ manager: figures are :class:`matplotlib.figure.Figure` objects, freed when the f
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Literal, Mapping, Sequence, Union, cast
 
 import matplotlib
 
 if "matplotlib.pyplot" not in sys.modules:  # headless; never switch an interactive user's backend
     matplotlib.use("Agg")
-from matplotlib.figure import Figure  # noqa: E402
-
 import numpy as np  # noqa: E402
+import numpy.typing as npt  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from controller.reports.numbers import percentiles  # noqa: E402
 
 __all__ = ["DPI", "target_vs_measured", "tracking_error", "timing_histograms", "phase_plane",
            "actuator_response", "compensator_diagnostics", "control_signals", "floors_time",
            "floors_fft", "coupling_force"]
+
+#: where a figure goes
+PathArg = Union[str, "os.PathLike[str]"]
+#: one run's samples, or a list of runs' (one line each)
+Signals = Union["npt.ArrayLike", Sequence["npt.ArrayLike"]]
 
 DPI = 110
 #: More points than this per line are thinned (min/max envelope or stride) before drawing.
@@ -49,15 +56,15 @@ _STATE_SHADE = {2: ("0.85", "ramp in"), 4: ("0.85", "ramp out"), 6: ("mistyrose"
 
 # ----------------------------------------------------------------------------------------- helpers
 
-def _arr(x) -> np.ndarray:
+def _arr(x: npt.ArrayLike) -> np.ndarray:
     return np.asarray(x, dtype=float).reshape(-1)
 
 
-def _as_list(x) -> list[np.ndarray]:
+def _as_list(x: Signals) -> list[np.ndarray]:
     """One array or a list of arrays -> list of 1-D float arrays."""
     if isinstance(x, (list, tuple)):
         return [_arr(v) for v in x]
-    return [_arr(x)]
+    return [_arr(cast("npt.ArrayLike", x))]
 
 
 def _labels(labels: Sequence[str] | None, n: int, default: str) -> list[str]:
@@ -102,7 +109,8 @@ def _thin(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[n
     return tt, yy
 
 
-def _new(nrows: int = 1, ncols: int = 1, *, height: float = 3.0, width: float = 10.0, sharex=True):
+def _new(nrows: int = 1, ncols: int = 1, *, height: float = 3.0, width: float = 10.0,
+         sharex: bool | Literal["none", "all", "row", "col"] = True) -> tuple[Figure, np.ndarray]:
     fig = Figure(figsize=(width, max(2.2, height * nrows if ncols == 1 else height)), dpi=DPI,
                  layout="constrained")
     axes = fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)
@@ -111,7 +119,7 @@ def _new(nrows: int = 1, ncols: int = 1, *, height: float = 3.0, width: float = 
     return fig, axes
 
 
-def _save(fig: Figure, path) -> Path:
+def _save(fig: Figure, path: PathArg) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=DPI)
@@ -137,7 +145,7 @@ def _peak_index(y: np.ndarray) -> int:
     return int(np.nanargmax(a))
 
 
-def _shade_states(ax, t: np.ndarray, state) -> None:
+def _shade_states(ax: Axes, t: np.ndarray, state: npt.ArrayLike | None) -> None:
     """Light background over the samples that are not RUNNING (ramp in/out grey, abort pink)."""
     if state is None:
         return
@@ -188,8 +196,9 @@ def _f_limit_hz(f: np.ndarray, spec: np.ndarray, fraction: float = 0.999) -> flo
 
 # ------------------------------------------------------------------------------------------ figures
 
-def target_vs_measured(path, t_s, target_m, measured_m, *, labels: Sequence[str] | None = None,
-                       command_m=None, state=None, running=None, window_s: float = 2.0,
+def target_vs_measured(path: PathArg, t_s: Signals, target_m: npt.ArrayLike, measured_m: Signals, *,
+                       labels: Sequence[str] | None = None, command_m: npt.ArrayLike | None = None,
+                       state: npt.ArrayLike | None = None, running: npt.ArrayLike | None = None, window_s: float = 2.0,
                        title: str = "") -> Path:
     """Target and measured displacement over the whole record, and a ``window_s`` zoom on the peak.
 
@@ -233,8 +242,8 @@ def target_vs_measured(path, t_s, target_m, measured_m, *, labels: Sequence[str]
     return _save(fig, path)
 
 
-def tracking_error(path, t_s, error_m, *, labels: Sequence[str] | None = None, noise_rms_m=None,
-                   state=None, title: str = "") -> Path:
+def tracking_error(path: PathArg, t_s: Signals, error_m: Signals, *, labels: Sequence[str] | None = None,
+                   noise_rms_m: float | None = None, state: npt.ArrayLike | None = None, title: str = "") -> Path:
     """Tracking error ``x_m − x_t`` over time, with a ±σ_noise band when the noise level is given."""
     es = _as_list(error_m)
     ts = _match(_as_list(t_s), len(es))
@@ -256,7 +265,7 @@ def tracking_error(path, t_s, error_m, *, labels: Sequence[str] | None = None, n
     return _save(fig, path)
 
 
-def _hist(ax, values: np.ndarray, name: str, color: str, lines: Mapping[str, float] | None = None):
+def _hist(ax: Axes, values: np.ndarray, name: str, color: str, lines: Mapping[str, float] | None = None) -> None:
     v = values[np.isfinite(values)]
     if v.size == 0:
         ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center")
@@ -277,7 +286,8 @@ def _hist(ax, values: np.ndarray, name: str, color: str, lines: Mapping[str, flo
     ax.legend(loc="upper right", fontsize=8)
 
 
-def timing_histograms(path, lateness_us, compute_us, *, period_error_us=None, title: str = "") -> Path:
+def timing_histograms(path: PathArg, lateness_us: npt.ArrayLike, compute_us: npt.ArrayLike, *,
+                      period_error_us: npt.ArrayLike | None = None, title: str = "") -> Path:
     """Histograms (log y) of lateness, compute time and, when given, period error; p50/p99/max lines."""
     panels = [("lateness after the deadline", _arr(lateness_us), "tab:blue"),
               ("compute time per cycle", _arr(compute_us), "tab:green")]
@@ -291,7 +301,7 @@ def timing_histograms(path, lateness_us, compute_us, *, period_error_us=None, ti
     return _save(fig, path)
 
 
-def phase_plane(path, target_m, measured_m, *, labels: Sequence[str] | None = None,
+def phase_plane(path: PathArg, target_m: Signals, measured_m: Signals, *, labels: Sequence[str] | None = None,
                 loop_areas: Sequence[float] | None = None, title: str = "") -> Path:
     """Measured vs target displacement (seed Fig. 6): a lagging actuator draws a loop, a matched one a line.
 
@@ -330,7 +340,8 @@ def phase_plane(path, target_m, measured_m, *, labels: Sequence[str] | None = No
     return _save(fig, path)
 
 
-def _response_windows(t: np.ndarray, x: np.ndarray, width_s: float, running=None) -> list[tuple[str, float]]:
+def _response_windows(t: np.ndarray, x: np.ndarray, width_s: float,
+                      running: npt.ArrayLike | None = None) -> list[tuple[str, float]]:
     """Centres of three windows: largest displacement, highest velocity, small displacement."""
     if t.size < 3:
         return [("record", float(t[0]) if t.size else 0.0)]
@@ -360,7 +371,8 @@ def _response_windows(t: np.ndarray, x: np.ndarray, width_s: float, running=None
     return out
 
 
-def actuator_response(path, t_s, target_m, measured_m, *, command_m=None, running=None,
+def actuator_response(path: PathArg, t_s: npt.ArrayLike, target_m: npt.ArrayLike, measured_m: npt.ArrayLike, *,
+                      command_m: npt.ArrayLike | None = None, running: npt.ArrayLike | None = None,
                       window_s: float = 2.0, title: str = "") -> Path:
     """Actuator response vs target in windows of large and small displacement and high velocity.
 
@@ -394,8 +406,8 @@ def _unit_of(name: str) -> tuple[str, str, float]:
     return name, "", 1.0
 
 
-def compensator_diagnostics(path, t_s, columns: Mapping[str, np.ndarray], *, state=None,
-                            title: str = "") -> Path:
+def compensator_diagnostics(path: PathArg, t_s: npt.ArrayLike, columns: Mapping[str, np.ndarray], *,
+                            state: npt.ArrayLike | None = None, title: str = "") -> Path:
     """One panel per compensator diagnostic (``delta_u_m``, ``healthy``, ...) over time.
 
     ``columns`` maps the diagnostic name (``comp_`` prefix optional) to its samples; units come
@@ -423,8 +435,9 @@ def compensator_diagnostics(path, t_s, columns: Mapping[str, np.ndarray], *, sta
     return _save(fig, path)
 
 
-def control_signals(path, t_s, valve_v, *, parts_v: Mapping[str, np.ndarray] | None = None,
-                    gains: Mapping[str, np.ndarray] | None = None, saturated=None, state=None,
+def control_signals(path: PathArg, t_s: npt.ArrayLike, valve_v: npt.ArrayLike, *,
+                    parts_v: Mapping[str, np.ndarray] | None = None, gains: Mapping[str, np.ndarray] | None = None,
+                    saturated: npt.ArrayLike | None = None, state: npt.ArrayLike | None = None,
                     valve_limit_v: float | None = 10.0, title: str = "") -> Path:
     """Valve voltage (with its PID and MCS parts) and the MCS adaptive gains over time.
 
@@ -450,7 +463,7 @@ def control_signals(path, t_s, valve_v, *, parts_v: Mapping[str, np.ndarray] | N
     ax.set_ylabel("voltage (V)")
     ax.set_title(title or "Valve voltage and MCS gains", fontsize=10)
     ax.legend(loc="upper right", fontsize=8, ncol=4)
-    if has_gains:
+    if has_gains and gains is not None:
         axg = axes[1, 0]
         for k, (name, y) in enumerate(gains.items()):
             axg.plot(*_thin(t, _arr(y)), color=COLORS[k % len(COLORS)], lw=0.8, label=name)
@@ -460,7 +473,7 @@ def control_signals(path, t_s, valve_v, *, parts_v: Mapping[str, np.ndarray] | N
     return _save(fig, path)
 
 
-def _floor_lists(floors_m, n_floors: int | None = None) -> list[np.ndarray]:
+def _floor_lists(floors_m: Signals, n_floors: int | None = None) -> list[np.ndarray]:
     out = []
     for f in (floors_m if isinstance(floors_m, (list, tuple)) else [floors_m]):
         a = np.asarray(f, dtype=float)
@@ -468,8 +481,8 @@ def _floor_lists(floors_m, n_floors: int | None = None) -> list[np.ndarray]:
     return out
 
 
-def floors_time(path, t_s, floors_m, reference_floors_m, *, labels: Sequence[str] | None = None,
-                title: str = "") -> Path:
+def floors_time(path: PathArg, t_s: Signals, floors_m: Signals, reference_floors_m: Signals, *,
+                labels: Sequence[str] | None = None, title: str = "") -> Path:
     """Floor displacements of the numerical substructure vs the reference solution (seed Fig. 7, time).
 
     ``floors_m``: array (N, n_floors), or a list of them, one per run (sharing ``t_s`` or with a list).
@@ -494,8 +507,8 @@ def floors_time(path, t_s, floors_m, reference_floors_m, *, labels: Sequence[str
     return _save(fig, path)
 
 
-def floors_fft(path, t_s, floors_m, reference_floors_m, *, labels: Sequence[str] | None = None,
-               title: str = "") -> Path:
+def floors_fft(path: PathArg, t_s: Signals, floors_m: Signals, reference_floors_m: Signals, *,
+               labels: Sequence[str] | None = None, title: str = "") -> Path:
     """Amplitude spectra of the floor displacements, hybrid vs reference (seed Fig. 7, frequency)."""
     fl = _floor_lists(floors_m)
     ts = _match(_as_list(t_s), len(fl))
@@ -521,8 +534,8 @@ def floors_fft(path, t_s, floors_m, reference_floors_m, *, labels: Sequence[str]
     return _save(fig, path)
 
 
-def coupling_force(path, t_s, measured_force_n, reference_force_n, *, labels: Sequence[str] | None = None,
-                   title: str = "") -> Path:
+def coupling_force(path: PathArg, t_s: Signals, measured_force_n: Signals, reference_force_n: npt.ArrayLike, *,
+                   labels: Sequence[str] | None = None, title: str = "") -> Path:
     """Coupling (restoring) force measured vs the reference solution, in time and frequency (Fig. 7)."""
     fs = _as_list(measured_force_n)
     ts = _match(_as_list(t_s), len(fs))

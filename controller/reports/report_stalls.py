@@ -15,9 +15,8 @@ import matplotlib
 
 if "matplotlib.pyplot" not in sys.modules:  # headless; never switch an interactive user's backend
     matplotlib.use("Agg")
-from matplotlib.figure import Figure  # noqa: E402
-
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from controller.reports.ridethrough import describe_stall  # noqa: E402
 

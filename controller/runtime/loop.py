@@ -25,16 +25,17 @@ from typing import Any, Callable, Protocol
 import can
 import numpy as np
 
-from controller.runtime import safety as sf
 from controller.compensation import create as create_compensator
-from controller.control.law import DIAGNOSTIC_KEYS as LAW_DIAGNOSTIC_KEYS, DisplacementLaw
+from controller.config.testdef import TestConfig
+from controller.control.law import DIAGNOSTIC_KEYS as LAW_DIAGNOSTIC_KEYS
+from controller.control.law import DisplacementLaw
+from controller.runtime import safety as sf
 from controller.runtime.faultinject import CycleInjector, faults_from_tables
-from rths_common.link import codec
 from controller.runtime.loop_idle import IdlePhases
 from controller.runtime.rig_values import FAULT_NAMES, RIG_FAULT, RIG_STATE_NAMES
 from controller.runtime.telemetry import RunFolder
-from controller.config.testdef import TestConfig
 from controller.runtime.timing import DeadlineClock
+from rths_common.link import codec
 
 log = logging.getLogger(__name__)
 

@@ -8,14 +8,30 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from controller.runtime import safety as sf
-from controller.runtime.rig_values import (FAULT_NAMES, REQ_ARM, REQ_HOLD, REQ_RESET, REQ_RUN, REQ_STOP,
-                                           RIG_ARMED, RIG_FAULT, RIG_OFF, RIG_RUNNING, RIG_STATE_NAMES)
+from controller.runtime.rig_values import (
+    FAULT_NAMES,
+    REQ_ARM,
+    REQ_HOLD,
+    REQ_RESET,
+    REQ_RUN,
+    REQ_STOP,
+    RIG_ARMED,
+    RIG_FAULT,
+    RIG_OFF,
+    RIG_RUNNING,
+    RIG_STATE_NAMES,
+)
 from controller.runtime.timing import DeadlineClock
 from rths_common.link import codec
+
+if TYPE_CHECKING:
+    from controller.config.testdef import TestConfig
+    from controller.control.law import DisplacementLaw
 
 log = logging.getLogger("controller.runtime.loop")  # the loop's log: quiet_runs and users filter it
 
@@ -28,6 +44,28 @@ NULL_ECHO_TIMEOUT_S = 0.1
 
 class IdlePhases:
     """Heartbeats, arming, dry run and the endings (mixed into ControlLoop)."""
+
+    if TYPE_CHECKING:  # what this mixin uses of ControlLoop (set and defined there)
+        cfg: TestConfig
+        link: codec.Link
+        law: DisplacementLaw
+        dt_s: float
+        lockstep: bool
+        stop: threading.Event | None
+        reset_rig: bool
+        state: str
+        fb_disp_m: float
+        fb_force_n: float
+        fb_ns: int | None
+        rig_state: int
+        rig_first_fault: int
+        rig_status_ns: int | None
+        hydraulics: dict[str, float]
+
+        def _send(self, name: str, values: dict[str, Any]) -> None: ...
+        def _drain(self) -> None: ...
+        def _set_state(self, state: str, **why: Any) -> None: ...
+        def _cycle_io(self, valve_v: float, active: bool, echo_timeout_s: float | None = None) -> None: ...
 
     def dry_run(self, duration_s: float) -> dict[str, Any]:
         """Check the whole chain without arming the rig: null commands only (the valve stays at null

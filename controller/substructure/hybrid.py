@@ -20,11 +20,11 @@ import math
 
 import numpy as np
 
-from rths_common.errors import ConfigError
 from controller.substructure.ground_motions import GroundMotion, resample
 from controller.substructure.integrators import INTEGRATORS, make_integrator
 from controller.substructure.models import LinearModel, PartitionedModel, StructureConfig, build_model
 from controller.substructure.reference import ReferenceSolution, reference_response
+from rths_common.errors import ConfigError
 
 __all__ = ["HybridSubstructure", "substeps_for"]
 

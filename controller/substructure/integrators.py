@@ -17,12 +17,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
 import scipy.linalg
 
-from rths_common import jit
-from rths_common.errors import ConfigError
 from controller.substructure import _cr_kernel
 from controller.substructure.models import LinearModel
+from rths_common import jit
+from rths_common.errors import ConfigError
 
 __all__ = ["CentralDifference", "ChenRicles", "INTEGRATORS", "make_integrator", "max_frequency_rad_s"]
 
@@ -52,7 +53,7 @@ class _Explicit:
         self._tmp2 = np.zeros(n)
         self.step_index = -1
 
-    def _check_ic(self, value, name: str) -> np.ndarray:
+    def _check_ic(self, value: npt.ArrayLike | None, name: str) -> np.ndarray:
         arr = np.zeros(self.n_dof) if value is None else np.asarray(value, float).reshape(-1)
         if arr.shape != (self.n_dof,) or not np.all(np.isfinite(arr)):
             raise ConfigError(f"expected {self.n_dof} finite values for {name}, got {value!r}", key=name)
@@ -112,7 +113,7 @@ class ChenRicles(_Explicit):
                                       self._h_alpha, self._h2_alpha], dtype=float)
         self.reset()
 
-    def reset(self, disp_m=None, vel_m_per_s=None) -> None:
+    def reset(self, disp_m: npt.ArrayLike | None = None, vel_m_per_s: npt.ArrayLike | None = None) -> None:
         """Back to the state before step 0: ``disp_next_m = x0`` (default: at rest)."""
         self.disp_next_m[:] = self._check_ic(disp_m, "disp_m")
         self._vel_next[:] = self._check_ic(vel_m_per_s, "vel_m_per_s")
@@ -220,7 +221,7 @@ class CentralDifference(_Explicit):
         self._vel0 = np.zeros(self.n_dof)
         self.reset()
 
-    def reset(self, disp_m=None, vel_m_per_s=None) -> None:
+    def reset(self, disp_m: npt.ArrayLike | None = None, vel_m_per_s: npt.ArrayLike | None = None) -> None:
         """Back to the state before step 0: ``disp_next_m = x0`` (default: at rest)."""
         self.disp_next_m[:] = self._check_ic(disp_m, "disp_m")
         self._vel0[:] = self._check_ic(vel_m_per_s, "vel_m_per_s")
@@ -261,11 +262,12 @@ class CentralDifference(_Explicit):
         self.step_index += 1
 
 
-INTEGRATORS = {"cr": ChenRicles, "central_difference": CentralDifference}
+INTEGRATORS: dict[str, type[ChenRicles] | type[CentralDifference]] = {"cr": ChenRicles,
+                                                                     "central_difference": CentralDifference}
 
 
 def make_integrator(name: str, model: LinearModel, dt_s: float, *,
-                    design_model: LinearModel | None = None):
+                    design_model: LinearModel | None = None) -> ChenRicles | CentralDifference:
     """An integrator by registry name (``"cr"`` or ``"central_difference"``)."""
     try:
         cls = INTEGRATORS[name]

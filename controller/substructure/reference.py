@@ -15,8 +15,8 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-from rths_common.errors import ConfigError
 from controller.substructure.models import LinearModel, PartitionedModel
+from rths_common.errors import ConfigError
 
 __all__ = ["ReferenceSolution", "foh_matrices", "reference_response"]
 

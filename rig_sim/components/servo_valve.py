@@ -7,11 +7,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rths_common.errors import ConfigError
-from rths_common.tomlconfig import param
 from rig_sim.components._check import validated
 from rig_sim.components._lti import second_order_zoh
-
+from rths_common.errors import ConfigError
+from rths_common.tomlconfig import param
 
 
 @dataclass(frozen=True)

@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from rig_sim.components._check import validated
 from rths_common.errors import ConfigError
 from rths_common.tomlconfig import param
-from rig_sim.components._check import validated
 
 SPECIMEN_KINDS = ("none", "linear", "bouc_wen", "stiffness_step")
 

@@ -10,9 +10,9 @@ import math
 import random
 from dataclasses import dataclass
 
-from rths_common.tomlconfig import param
 from rig_sim.components._check import validated
 from rig_sim.components._lti import second_order_zoh
+from rths_common.tomlconfig import param
 
 
 @dataclass(frozen=True)

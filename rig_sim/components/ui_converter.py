@@ -7,8 +7,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rths_common.tomlconfig import param
 from rig_sim.components._check import validated
+from rths_common.tomlconfig import param
 
 
 @dataclass(frozen=True)

@@ -32,8 +32,13 @@ import functools
 import math
 from typing import Any, Callable, Iterable, Mapping
 
-from cantools.database.conversion import (BaseConversion, IdentityConversion, LinearConversion,
-                                          LinearIntegerConversion, NamedSignalConversion)
+from cantools.database.conversion import (
+    BaseConversion,
+    IdentityConversion,
+    LinearConversion,
+    LinearIntegerConversion,
+    NamedSignalConversion,
+)
 
 from rths_common.link.e2e_table import FRAME_BYTES, profile2_crc8, profile2_tables
 

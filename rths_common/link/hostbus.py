@@ -49,8 +49,15 @@ import can
 from can.typechecking import CanFilters
 
 from rths_common.link import hostbus_frame as frame
-from rths_common.link.hostbus_channel import (MEMBER_NAME, channel_directory, default_root, member_name,
-                                             open_generation, private_directory, remove_if_stale)
+from rths_common.link.hostbus_channel import (
+    MEMBER_NAME,
+    channel_directory,
+    default_root,
+    member_name,
+    open_generation,
+    private_directory,
+    remove_if_stale,
+)
 
 log = logging.getLogger(__name__)
 _BUS_LOG = logging.getLogger("can.bus")  # where can.BusABC.recv logs each received frame

@@ -9,6 +9,7 @@ frame as the integer they are; hot paths bind plain ``int(...)`` constants from 
 from __future__ import annotations
 
 from enum import IntEnum
+from typing import Any
 
 from rths_common.link.codec import load_database
 
@@ -23,18 +24,19 @@ VALUE_TABLES = {
 }
 
 
-def _from_value_tables() -> dict[str, type[IntEnum]]:
+def _from_value_tables() -> dict[str, Any]:
     db = load_database()  # the shipped DBC: the protocol both programs speak
-    out: dict[str, type[IntEnum]] = {}
+    out: dict[str, Any] = {}
     for name, (message, signal) in VALUE_TABLES.items():
-        choices = db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
-        out[name] = IntEnum(name, [(str(label), int(value)) for value, label in choices.items()],  # type: ignore[misc]
-                            module=__name__)
+        choices: dict[Any, Any] = db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
+        members = [(str(label), int(value)) for value, label in choices.items()]
+        out[name] = IntEnum(name, members, module=__name__)  # type: ignore[misc]
     return out
 
 
 _ENUMS = _from_value_tables()
-RigState = _ENUMS["RigState"]
-Fault = _ENUMS["Fault"]
-ControlRequest = _ENUMS["ControlRequest"]
-CommandMode = _ENUMS["CommandMode"]
+# Any to a type checker: the members come from the DBC at import, so no checker can list them
+RigState: Any = _ENUMS["RigState"]
+Fault: Any = _ENUMS["Fault"]
+ControlRequest: Any = _ENUMS["ControlRequest"]
+CommandMode: Any = _ENUMS["CommandMode"]

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from controller.compensation import REGISTRY, Compensator, create, describe, help_text
-from tests.kits.toy import ToyActuator, earthquake_like_target, simulate
 from rths_common.errors import ConfigError
+from tests.kits.toy import ToyActuator, earthquake_like_target, simulate
 
 DT_S = 1e-3
 NAMES = sorted(REGISTRY)

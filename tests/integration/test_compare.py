@@ -78,7 +78,8 @@ def test_compare_runs_every_spec_keeps_folders_and_tunes_the_anchors(tmp_path):
     # OSI is told only what seed Eq. 3 asks: K dt >= the largest lag in the target's band
     assert "delay_s" not in rows["osi"]["params"]
     k = rows["osi"]["params"]["k_lag"]
-    assert k == res["identified"]["osi_k_lag"] and (k - 1) * 1e-3 < res["identified"]["max_delay_ms_at_target"] * 1e-3 <= k * 1e-3
+    max_delay_s = res["identified"]["max_delay_ms_at_target"] * 1e-3
+    assert k == res["identified"]["osi_k_lag"] and (k - 1) * 1e-3 < max_delay_s <= k * 1e-3
     for r in rows.values():
         assert r["all_done"]
         assert (Path(r["runs"][0]["run_dir"]) / "metrics.json").exists()

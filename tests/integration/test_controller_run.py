@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.config.testdef import SafetySection
 from controller.runtime.safety import STATE_CODE
 from controller.runtime.telemetry import read_events, read_telemetry
-from controller.config.testdef import SafetySection
 from tests.conftest import REPO, program, start, wait_ready, wait_running
 
 pytestmark = pytest.mark.integration

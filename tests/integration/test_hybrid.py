@@ -15,10 +15,10 @@ import pytest
 
 from controller.cli import main
 from controller.commands.demo import run_demo, scenario_path
-from rths_common.link import bus as busmod
 from controller.commands.runner import run_test
-from controller.runtime.telemetry import read_telemetry
 from controller.config.testdef import load_test
+from controller.runtime.telemetry import read_telemetry
+from rths_common.link import bus as busmod
 from tests.conftest import program
 
 pytestmark = pytest.mark.integration

@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 
 from controller.commands.demo import DEMO_RIG_WATCHDOG_S, DEMO_SAFETY, scenario_path
+from controller.commands.runner import run_test
+from controller.config.testdef import load_test
+from controller.runtime.telemetry import FRAME_DTYPE, FRAMES_BIN, read_telemetry
 from rths_common.link import bus as busmod
 from rths_common.link.codec import load_database
-from controller.commands.runner import run_test
-from controller.runtime.telemetry import FRAMES_BIN, FRAME_DTYPE, read_telemetry
-from controller.config.testdef import load_test
 
 pytestmark = pytest.mark.integration
 

@@ -20,10 +20,10 @@ import time
 import numpy as np
 import pytest
 
+from rig_sim.config import default_rig_config
 from rths_common.link import hub
 from rths_common.link.codec import CRC_ERROR, Link
 from rths_common.link.wire import frame_bits
-from rig_sim.config import default_rig_config
 from tests.conftest import REPO, start, wait_ready
 
 pytestmark = pytest.mark.integration
@@ -202,7 +202,7 @@ def _cmd_to_feedback_latency_s(frames) -> np.ndarray:
     is the rig's answer time plus one more hub pass: the same path a RIG_Status takes."""
     last_cmd: dict[int, float] = {}
     out = []
-    for t, name, counter, values, kind in frames:
+    for t, name, counter, values, _kind in frames:
         if name == "RTHS_Command":
             last_cmd[counter] = t
         elif name == "RIG_Feedback" and values is not None:

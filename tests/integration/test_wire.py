@@ -7,14 +7,13 @@ import shlex
 import shutil
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
 
 from rths_common.link.bus import vcan0_available
 from rths_common.link.hub import port_open
-from tests.conftest import free_port, program, start, wait_ready
+from tests.conftest import program, start, wait_ready
 
 pytestmark = pytest.mark.integration
 

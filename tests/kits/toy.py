@@ -1,9 +1,10 @@
 """A toy actuator and a synthetic target for validating compensators offline (no bus, no rig).
 
 Used by the unit and contract tests and by ``tools/bench_compensators.py``; not part of the programs
-(score runs with ``controller.reports.metrics``: ``nrms_error_pct`` is J2, ``tracking_delay_s`` J1). The plant is the one of DESIGN §6's feasibility check: a first-order lag (12 ms) followed by a
-pure delay (2 ms), at the control sub-step; the target is the displacement of a 1.5 Hz SDOF oscillator
-under a synthetic, band-limited, earthquake-like ground acceleration.
+(score runs with ``controller.reports.metrics``: ``nrms_error_pct`` is J2, ``tracking_delay_s`` J1).
+The plant is the one of DESIGN §6's feasibility check: a first-order lag (12 ms) followed by a pure
+delay (2 ms), at the control sub-step; the target is the displacement of a 1.5 Hz SDOF oscillator under
+a synthetic, band-limited, earthquake-like ground acceleration.
 """
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ import pytest
 
 from rths_common.errors import BusError
 from rths_common.link import bus as busmod
-from tests.conftest import free_port, program
+from tests.conftest import program
 
 
 def test_unknown_interface_lists_the_available_ones():

@@ -14,7 +14,8 @@ import can
 import cantools
 import pytest
 from cantools.autosar import apply_profile2_crc, check_profile2_crc, compute_profile2_crc
-from hypothesis import HealthCheck, assume, given, settings, strategies as st
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
 
 from rths_common.link import codec
 from rths_common.link.codec import E2E_COUNTER, E2E_CRC, Link, default_dbc_path
@@ -349,7 +350,8 @@ def test_a_reader_classifies_and_counts_as_classify_does(which, compiled):
     db = DB if which == "ours" else ODD
     names = ("RIG_Feedback", "RIG_Status", "RTHS_Command") if which == "ours" else \
         ("ODD_Scaled", "ODD_Choices", "ODD_BigEndian")  # (RTHS_Command: our own; ODD_BigEndian: cantools)
-    for name in names:
+
+    def check_message(name: str) -> None:  # a function per message: its check binds this name
         msg = db.get_message_by_name(name)
         signals = _rx_signals(msg)
 
@@ -377,6 +379,9 @@ def test_a_reader_classifies_and_counts_as_classify_does(which, compiled):
             assert fast.stats.as_dict() == ref.stats.as_dict()
 
         check()
+
+    for name in names:
+        check_message(name)
 
 
 def test_a_reader_leaves_frames_whose_bytes_raise_to_classify():

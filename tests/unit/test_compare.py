@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from controller.commands import compare as cmp
-from controller.config import scenario_targets as st
 from controller.commands.demo import scenario_dir
+from controller.config import scenario_targets as st
 from rths_common.errors import ConfigError
 
 SCENARIOS = sorted(p.name for p in scenario_dir().glob("compare_*.toml"))

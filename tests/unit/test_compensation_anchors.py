@@ -17,9 +17,10 @@ from controller.compensation import create, fit_three_pole_model, three_pole_frf
 from controller.compensation._discrete import SosFilter, backward_difference_weights
 from controller.compensation.model_based import ModelBasedFeedforward
 from controller.compensation.polynomial import lagrange_extrapolation_coefficients
-from controller.reports.metrics import nrms_error_pct as j2_percent, tracking_delay_s
-from tests.kits.toy import ToyActuator, earthquake_like_target, simulate
+from controller.reports.metrics import nrms_error_pct as j2_percent
+from controller.reports.metrics import tracking_delay_s
 from rths_common.errors import ConfigError
+from tests.kits.toy import ToyActuator, earthquake_like_target, simulate
 
 DT_S = 1e-3
 PLANT_DELAY_S = 0.003 + math.exp(-1 / 12) / (1 - math.exp(-1 / 12)) * DT_S  # 14.5 ms

@@ -8,7 +8,7 @@ import re
 import cantools
 import pytest
 
-from rths_common.link.codec import E2E_COUNTER, E2E_CRC, Link, REQUIRED, VALID, default_dbc_path
+from rths_common.link.codec import E2E_COUNTER, E2E_CRC, REQUIRED, VALID, Link, default_dbc_path
 
 UNIT_OF_SUFFIX = {"_m": "m", "_n": "N", "_v": "V", "_pa": "Pa", "_a": "A", "_s": "s", "_m_per_s": "m/s",
                   "_hz": "Hz", "_pct": "%"}
@@ -129,8 +129,8 @@ def test_out_of_range_value_refused_on_encode(db):
 
 
 def test_readme_protocol_table_matches_dbc(db):
-    from tests.conftest import REPO
     from rths_common.link.protocol_doc import protocol_table
+    from tests.conftest import REPO
 
     readme = (REPO / "README.md").read_text()
     assert protocol_table(db) in readme, (

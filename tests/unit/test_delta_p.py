@@ -10,10 +10,10 @@ import math
 import pytest
 
 from controller.control.law import ControlConfig, DeltaPConfig, DisplacementLaw, delta_p_gain
+from rig_sim.components.servo_valve import ServoValve
+from rig_sim.config import default_rig_config
 from rths_common.errors import ConfigError
 from rths_common.tomlconfig import from_mapping
-from rig_sim.components.servo_valve import ServoValve, ServoValveParams
-from rig_sim.config import default_rig_config
 
 DT_S = 1e-3
 

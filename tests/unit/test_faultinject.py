@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from rths_common.errors import ConfigError
 from controller.runtime.faultinject import CycleInjector, fault_from_mapping, faults_from_tables, parse_cycle_fault
+from rths_common.errors import ConfigError
 
 DT = 1e-3
 

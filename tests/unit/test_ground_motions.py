@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rths_common.errors import RecordError
 from controller.substructure import ground_motions as gm
+from rths_common.errors import RecordError
 
 FILES = Path(__file__).resolve().parents[1] / "files"
 DATA = Path(gm.__file__).resolve().parent / "data"
@@ -145,7 +145,8 @@ def test_plot_motion_writes_a_figure(tmp_path):
     assert out.stat().st_size > 10_000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
 
 
 @settings(max_examples=40, deadline=None)

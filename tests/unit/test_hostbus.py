@@ -116,7 +116,7 @@ def _elapsed_s(bus: can.BusABC, timeout_s: float, n: int) -> list[float]:
 def test_sub_millisecond_timeouts_are_honoured(buses):
     """recv(0.4 ms) on an empty bus: never shorter, and (median) over before the cycle's work must
     start; a wait rounded up to a whole millisecond (poll, epoll, socket timeouts) misses that."""
-    a, b = buses(), buses()
+    _other, b = buses(), buses()  # a second member: b waits on a bus with someone on it
     waits = _elapsed_s(b, ECHO_WAIT_S, 41)
     assert waits[0] >= ECHO_WAIT_S
     assert waits[len(waits) // 2] < ECHO_WAIT_S + MAX_OVERSHOOT_S, waits
@@ -305,13 +305,13 @@ def test_a_reader_thread_and_a_sender_survive_members_coming_and_going(buses, ch
     t = threading.Thread(target=reader)
     t.start()
     try:
-        for round_ in range(20):
+        for _round in range(20):
             others = [HostBus(channel=chan) for _ in range(2)]
             for i in range(20):
                 a.send(msg(0x100 + i))
                 others[i % 2].send(msg(0x200))
             others[0].shutdown()
-            for i in range(5):
+            for _ in range(5):
                 a.send(msg(0x300))
             others[1]._close_all()  # gone without a word (as a killed process)
             a.send(msg(0x400))

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 from controller.compensation import create
-from rths_common.errors import ConfigError, RecordError
-from controller.config.hybrid_source import (HybridConfig, HybridSource, build_hybrid_source,
-                                      hybrid_config_from_mapping)
+from controller.config.hybrid_source import HybridConfig, HybridSource, build_hybrid_source, hybrid_config_from_mapping
 from controller.config.testdef import TestConfig as _TestConfig
+from rths_common.errors import ConfigError, RecordError
 from rths_common.tomlconfig import check_defaults, from_mapping
 
 DT_S = 1e-3

@@ -15,10 +15,10 @@ import math
 import numpy as np
 import pytest
 
-from rths_common import jit
 from controller.compensation.osi import OnlineSystemIdentification
 from controller.substructure.integrators import ChenRicles
 from controller.substructure.models import LinearModel
+from rths_common import jit
 
 pytestmark = pytest.mark.skipif(not jit.available(), reason="numba not installed or RTHS_JIT=0: nothing compiled")
 

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from hypothesis import given
 
+from controller.commands.demo import scenario_path
+from controller.commands.runner import _diagnostic_keys
+from controller.config.testdef import load_test
 from controller.runtime import loop as loopmod
 from controller.runtime import safety as sf
-from controller.commands.demo import scenario_path
-from rths_common.link.codec import Link
 from controller.runtime.loop import ArrayTarget, ControlLoop
-from controller.commands.runner import _diagnostic_keys
 from controller.runtime.telemetry import RunFolder, read_telemetry
-from controller.config.testdef import load_test
+from rths_common.link.codec import Link
 from tests.unit.test_codec_compiled import DB, SEQUENCES, _frames, _make
 
 CHANNEL = itertools.count()

@@ -262,8 +262,8 @@ def test_probe_leaves_real_time_as_it_found_it(no_bus):
 
 
 def test_probe_refuses_a_bad_duration():
-    from rths_common.errors import ConfigError
     from controller.commands.machine_probe import run_probe
+    from rths_common.errors import ConfigError
 
     cfg, base = _osi_case()
     with pytest.raises(ConfigError, match="probe duration"):

@@ -246,9 +246,9 @@ def test_machine_speed_tool_prints_the_calibration_line():
 def test_run_json_records_the_machine_and_the_real_time_setup(tmp_path, clock):
     import dataclasses
 
-    from rths_common.link import bus as busmod
     from controller.commands.runner import run_test
     from controller.config.testdef import load_test
+    from rths_common.link import bus as busmod
 
     cfg = load_test(REPO / "tests" / "files" / "sine_1hz_10mm.toml",
                     {"test.clock": clock, "target.duration_s": 0.3, "safety.ramp_in_s": 0.05,

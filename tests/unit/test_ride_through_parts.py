@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
+from controller.config.testdef import load_test
 from controller.control.law import ControlConfig, DisplacementLaw
 from controller.control.mcs import MCS
-from rths_common.errors import ConfigError
 from controller.reports.ridethrough import describe_stall, stall_metrics
 from controller.runtime.telemetry import telemetry_dtype
-from controller.config.testdef import load_test
+from rths_common.errors import ConfigError
 
 DT = 1e-3
 

@@ -8,10 +8,10 @@ import signal
 
 import pytest
 
-from rths_common.link import bus as busmod
 from rig_sim import cli
 from rig_sim.config import BENCHMARK_RIG_PATH, DEFAULT_RIG_PATH, default_rig_config
 from rig_sim.derived import derived_figures
+from rths_common.link import bus as busmod
 
 
 @pytest.fixture

@@ -7,14 +7,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rths_common.errors import ConfigError
 from rig_sim.components.cylinder import Cylinder, CylinderParams
 from rig_sim.components.servo_valve import ServoValve, ServoValveParams
-from rig_sim.components.specimen import (BoucWenSpecimen, LinearSpecimen, SpecimenParams,
-                                         StiffnessStepSpecimen, build_specimen)
-from rig_sim.components.transducer import (LoadCellParams, SensorChain, TransducerParams,
-                                           displacement_chain, load_cell_chain)
+from rig_sim.components.specimen import (
+    BoucWenSpecimen,
+    LinearSpecimen,
+    SpecimenParams,
+    StiffnessStepSpecimen,
+    build_specimen,
+)
+from rig_sim.components.transducer import (
+    LoadCellParams,
+    SensorChain,
+    TransducerParams,
+    displacement_chain,
+    load_cell_chain,
+)
 from rig_sim.components.ui_converter import UIConverter, UIConverterParams
+from rths_common.errors import ConfigError
 
 DT = 1.0e-4
 COMPONENTS = Path(__file__).resolve().parents[2] / "rig_sim" / "components"

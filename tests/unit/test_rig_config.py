@@ -6,18 +6,27 @@ from pathlib import Path
 
 import pytest
 
-from rths_common import tomlconfig
-from rths_common.errors import ConfigError
-from rig_sim.config import (BenchmarkParams, ProfileParams, RigConfig, SafetyParams, SimParams,
-                            benchmark_rig_config, default_rig_config, load_rig_config,
-                            max_internal_step_s, shipped_rig_paths)
 from rig_sim.components.cylinder import CylinderParams
 from rig_sim.components.servo_valve import ServoValveParams
 from rig_sim.components.specimen import SpecimenParams
 from rig_sim.components.transducer import LoadCellParams, TransducerParams
 from rig_sim.components.ui_converter import UIConverterParams
+from rig_sim.config import (
+    BenchmarkParams,
+    ProfileParams,
+    RigConfig,
+    SafetyParams,
+    SimParams,
+    benchmark_rig_config,
+    default_rig_config,
+    load_rig_config,
+    max_internal_step_s,
+    shipped_rig_paths,
+)
 from rig_sim.derived import derived_figures
 from rig_sim.plant import build_plant
+from rths_common import tomlconfig
+from rths_common.errors import ConfigError
 
 DEFAULT_TOML = Path(__file__).resolve().parents[2] / "rig_sim" / "data" / "default_rig.toml"
 

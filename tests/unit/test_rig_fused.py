@@ -15,9 +15,9 @@ import struct
 
 import pytest
 
-from rths_common import jit, tomlconfig
 from rig_sim.config import RigConfig, default_rig_config
 from rig_sim.plant import HydraulicPlant
+from rths_common import jit, tomlconfig
 
 VARIANTS = {
     "default": {},

@@ -3,14 +3,13 @@ from __future__ import annotations
 
 import pytest
 
-from rths_common.errors import ConfigError
 from rig_sim import node as rn
-from rig_sim.config import DEFAULT_VALVE_HOLD_S, benchmark_rig_config, default_rig_config, valve_hold_s
+from rig_sim.config import DEFAULT_VALVE_HOLD_S, RigConfig, benchmark_rig_config, default_rig_config, valve_hold_s
 from rig_sim.node import NodeSettings
 from rig_sim.plant import PlantSample
-from tests.unit.test_rig_node import FakePlant, Harness
+from rths_common.errors import ConfigError
 from rths_common.tomlconfig import from_mapping, to_mapping
-from rig_sim.config import RigConfig
+from tests.unit.test_rig_node import FakePlant, Harness
 
 MS = 1_000_000
 

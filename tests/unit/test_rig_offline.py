@@ -1,14 +1,12 @@
 """Offline tools: valve step, closed-loop FRF (stepped sine and chirp), plots."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
-from rths_common import tomlconfig
 from rig_sim.config import RigConfig, default_rig_config
-from rig_sim.offline import (closed_loop_frf, frf_rows, plot_frf, plot_step, run_p_loop, step_summary,
-                             valve_step)
+from rig_sim.offline import closed_loop_frf, frf_rows, plot_frf, plot_step, run_p_loop, step_summary, valve_step
+from rths_common import tomlconfig
 from rths_common.delay import tracking_delay_s
 
 

@@ -7,12 +7,18 @@ import math
 import numpy as np
 import pytest
 
-from rths_common import tomlconfig
-from rths_common.errors import ConfigError
 from rig_sim.config import RigConfig, benchmark_rig_config, default_rig_config
 from rig_sim.offline import closed_loop_frf, plant_frf, run_p_loop, valve_step
-from rig_sim.plant import (BenchmarkPlant, HydraulicPlant, PlantSample, benchmark_frequency_response,
-                           build_plant, perturbed_benchmark_params)
+from rig_sim.plant import (
+    BenchmarkPlant,
+    HydraulicPlant,
+    PlantSample,
+    benchmark_frequency_response,
+    build_plant,
+    perturbed_benchmark_params,
+)
+from rths_common import tomlconfig
+from rths_common.errors import ConfigError
 
 
 def variant(base: RigConfig, **dotted) -> RigConfig:
@@ -200,7 +206,7 @@ def test_stiffness_step_shows_in_held_force(cfg):
     plant = HydraulicPlant(c, 0)
     forces = []
     u_prev = 0.0
-    for k in range(2000):
+    for _ in range(2000):
         s = plant.sample()
         forces.append((s.force_n, s.true_disp_m))
         u = 800.0 * (5e-3 - s.disp_m)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from rths_common.errors import ConfigError
 from controller.config.testdef import load_test
+from rths_common.errors import ConfigError
 from tests.conftest import REPO, program
 
 GOOD = (REPO / "tests" / "files" / "sine_1hz_10mm.toml").read_text()

@@ -7,12 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from rths_common.errors import ConfigError
 from controller.substructure import ground_motions as gm
 from controller.substructure.hybrid import HybridSubstructure, substeps_for
-from controller.substructure.models import (Specimen, partition,
-                                            sdof_instability_case_b, vrths_benchmark_case)
+from controller.substructure.models import Specimen, partition, sdof_instability_case_b, vrths_benchmark_case
 from controller.substructure.reference import reference_response
+from rths_common.errors import ConfigError
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from rths_common.errors import ConfigError
-from controller.substructure.integrators import (CentralDifference, ChenRicles, make_integrator,
-                                                 max_frequency_rad_s)
+from controller.substructure.integrators import CentralDifference, ChenRicles, make_integrator, max_frequency_rad_s
 from controller.substructure.models import LinearModel, vrths_benchmark_case
+from rths_common.errors import ConfigError
 
 M_KG, F_HZ = 1000.0, 3.0
 W = 2 * math.pi * F_HZ

@@ -7,11 +7,20 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from controller.substructure.models import (
+    LinearModel,
+    Specimen,
+    StructureConfig,
+    build_model,
+    modal_damping,
+    natural_frequencies_hz,
+    partition,
+    rayleigh_damping,
+    sdof_instability_case_b,
+    shear_stiffness,
+    vrths_benchmark_case,
+)
 from rths_common.errors import ConfigError
-from controller.substructure.models import (LinearModel, Specimen, StructureConfig, build_model,
-                                            modal_damping, natural_frequencies_hz, partition,
-                                            rayleigh_damping, sdof_instability_case_b,
-                                            shear_stiffness, vrths_benchmark_case)
 from rths_common.tomlconfig import check_defaults, from_mapping
 
 

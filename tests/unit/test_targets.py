@@ -6,11 +6,23 @@ import math
 import numpy as np
 import pytest
 
+from controller.config.targets import (
+    TARGET_KINDS,
+    ChirpTarget,
+    FileTarget,
+    MultiSineTarget,
+    RampTarget,
+    SineTarget,
+    apply_taper,
+    chirp_frequency_hz,
+    chirp_phase_rad,
+    file_samples,
+    generate,
+    parse_displacement_text,
+    read_displacement_file,
+    target_from_mapping,
+)
 from rths_common.errors import ConfigError, RecordError
-from controller.config.targets import (TARGET_KINDS, ChirpTarget, FileTarget, MultiSineTarget, RampTarget,
-                                SineTarget, apply_taper, chirp_frequency_hz, chirp_phase_rad,
-                                file_samples, generate, parse_displacement_text, read_displacement_file,
-                                target_from_mapping)
 from rths_common.tomlconfig import check_defaults
 
 DT = 1e-3
