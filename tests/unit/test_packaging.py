@@ -135,3 +135,26 @@ def test_a_run_folder_is_written_without_the_cli_or_the_bus(tmp_path):
             "rf.write_json('m.json', {'x': float('nan')}); rf.event('state', state='DONE')")
     assert _modules_loaded(code) == []
     assert (tmp_path / "m.json").read_text().replace(" ", "").replace("\n", "") == '{"x":null}'
+
+
+def test_ci_checks_before_the_tests_with_pinned_versions():
+    """.ci/run installs from constraints.txt and runs ruff and mypy before pytest; constraints.txt pins
+    every dependency and every extra's package to one version inside its range."""
+    ci = (REPO / ".ci" / "run").read_text()
+    assert "-c constraints.txt" in ci and "'.[test,dev]'" in ci
+    pytest_at = ci.index("\npython -m pytest")
+    assert -1 < ci.find("\nruff check .") < pytest_at and -1 < ci.find("\nmypy") < pytest_at
+    pins = {}
+    for line in (REPO / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            pins[re.sub(r"[-_.]+", "-", name.strip().lower())] = version.strip()
+    cfg = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    wanted = list(cfg["dependencies"]) + [r for extra in cfg["optional-dependencies"].values() for r in extra]
+    from packaging.requirements import Requirement  # pytest's own dependency
+
+    for text in wanted:
+        req = Requirement(text)
+        name = re.sub(r"[-_.]+", "-", req.name.lower())
+        assert pins.get(name), f"{name} ({text}) is not pinned in constraints.txt"
+        assert req.specifier.contains(pins[name]), f"constraints.txt pins {name} {pins[name]}, outside {text}"
