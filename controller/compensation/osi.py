@@ -26,36 +26,46 @@ _FALLBACK = 0
 
 @dataclasses.dataclass(frozen=True)
 class OsiParams:
-    k_lag: int = param(16, ge=1, le=1000,
-                       doc="update interval K in sub-steps; K*dt must be >= the largest actuator lag "
-                           "(seed Eq. 3)")
+    k_lag: int = param(2, ge=1, le=1000,
+                       doc="update interval K in sub-steps: theta is updated every K sub-steps and the "
+                           "regressor lags are K apart (seed Eqs. 4, 6). The seed's Eq. 3 (K*dt >= the "
+                           "largest lag) is met by the identification delay D instead (id_delay, lag_s), "
+                           "so K can be short: OSI then predicts K + lag ahead, not 2 x lag (docs/osi.md)")
+    lag_s: float = param(0.015, unit="s", gt=0.0, le=1.0,
+                         doc="largest actuator lag delta_t of seed Eq. 3; the identification delay is "
+                             "D = ceil(lag_s/dt) sub-steps unless id_delay is given. Default: the default "
+                             "rig's 14.5 ms at Kp 8; rths compare sets it from its sweep")
     id_delay: int = param(0, ge=0, le=1000,
-                          doc="identification delay D in sub-steps (0 = k_lag): the regression target "
-                              "is y = delta_u(n-D) + e(n), paired with phi(n-D). Seed Eq. 3's rule, "
-                              "D*dt >= the actuator lag, then applies to D, and k_lag (update interval "
-                              "and regressor spacing) may be shorter than the lag (docs/osi.md)")
+                          doc="identification delay D in sub-steps (0 = ceil(lag_s/dt)): the regression "
+                              "target is y = delta_u(n-D) + e(n), paired with phi(n-D). Seed Eq. 3's rule, "
+                              "D*dt >= the actuator lag, applies to D; id_delay = k_lag is the seed's "
+                              "reading (the target waits K sub-steps; docs/osi.md)")
     n_u: int = param(6, ge=1, le=20, doc="model order n_u: 3*n_u parameters (seed Eqs. 6-7)")
     forgetting_factor: float = param(0.98, gt=0.0, le=1.0,
                                      doc="RLS forgetting factor lambda per update (seed: 0.96-0.99); "
                                          "'lambda' is accepted as an alias")
     p0: float = param(1.0e4, gt=0.0, le=1.0e12,
-                      doc="initial covariance P(0) = p0*I in scaled regressor units")
+                      doc="initial covariance of the velocity group, in scaled regressor units: P(0) "
+                          "is diagonal, p0 on the v group and p0*p0_ar_ratio on the -delta_u and e "
+                          "groups")
     p0_ar_ratio: float = param(1.0e-6, gt=0.0, le=1.0,
                                doc="initial covariance of the -delta_u and e groups relative to p0 "
                                    "(the v group gets p0): the model starts as a velocity predictor "
                                    "and grows its ARMAX part from data")
     du_vel_factor: float = param(2.0, gt=0.0,
-                                 doc="bound |delta_u| <= du_vel_factor*K*dt*peak|v| (peak with 1 s "
-                                     "decay): the lead needed for a lag <= K*dt")
+                                 doc="bound |delta_u| <= du_vel_factor*max(K, D)*dt*peak|v| (peak with "
+                                     "1 s decay): twice the lead a lag of max(K, D)*dt needs")
     disp_scale_m: float = param(1.0e-3, unit="m", gt=0.0,
                                 doc="regressor scaling unit: delta_u, K*dt*v and e are stored in "
                                     "units of disp_scale_m (all three groups are displacements)")
+    normalize: bool = param(True, doc="normalized RLS: each equation (phi, y) is divided by "
+                                      "s = sqrt(|velocity group of phi|^2 + norm_floor_m^2), so P does "
+                                      "not wind up as the amplitude decays; False: the plain RLS of the "
+                                      "seed")
     norm_floor_m: float = param(1.0e-4, unit="m", gt=0.0,
-                                doc="normalized RLS: each update is divided by "
-                                    "sqrt(|phi|^2 + norm_floor_m^2), so P does not wind up as the "
-                                    "amplitude decays")
+                                doc="floor of the normalization s (see normalize), in m before scaling")
     trace_max: float = param(20.0, gt=0.0,
-                             doc="covariance trace limit (normalized units), a ratchet: trace(P) "
+                             doc="covariance trace limit (regressor units), a ratchet: trace(P) "
                                  "may never rise above max(trace_max, the lowest trace reached so "
                                  "far); P is scaled down when it would")
     gate_vel_m_per_s: float = param(1.0e-3, unit="m/s", ge=0.0,
@@ -70,8 +80,9 @@ class OsiParams:
     theta_max: float = param(1.0e3, gt=0.0,
                              doc="health: max |theta_i| (scaled units) before fallback")
     health_ratio: float = param(1.2, gt=0.0,
-                                doc="health: fall back when rms(e) > health_ratio * rms(K*dt*v) + "
-                                    "health_floor_m (K*dt*v estimates the uncompensated error)")
+                                doc="health: fall back when rms(e) > health_ratio * rms(max(K, D)*dt*v) "
+                                    "+ health_floor_m (max(K, D)*dt*v estimates the uncompensated error "
+                                    "of a lag that long)")
     health_floor_m: float = param(5.0e-5, unit="m", ge=0.0,
                                   doc="health: error floor (noise) added to the threshold")
     health_window_s: float = param(0.5, unit="s", gt=0.0,
@@ -95,6 +106,13 @@ class OsiParams:
                                          "breaks the loop through the specimen force with far less "
                                          "low-frequency lag than velocity_filter_hz")
     velocity_notch_q: float = param(1.0, gt=0.0, le=100.0, doc="quality factor of the velocity notch")
+    stale_cycles_passed: int = param(2, ge=0, le=1000,
+                                     doc="cycles in a row without a new feedback frame (real time) whose "
+                                         "repeated measurement is still used as it is; from the next one "
+                                         "on it is missing (e held, no identification from windows that "
+                                         "contain it). Feedback 1-2 cycles late is a lag the loop really "
+                                         "has; a longer run is an outage that would teach a false lag "
+                                         "(0: every repeated sample is missing; docs/osi.md)")
     max_reengage: int = param(3, ge=0, le=1000,
                               doc="re-engagements allowed after fallbacks; after that the "
                                   "compensator stays uncompensated (healthy = 0)")
@@ -140,12 +158,16 @@ class OnlineSystemIdentification(Compensator):
 
           ε = y − φ(n−D)ᵀθ,  g = Pφ/(λ + φᵀPφ),  θ ← θ + g ε,  P ← (P − g φᵀP)/λ.
 
-      D = ``id_delay`` (default K: DESIGN §6's reading). Seed Eq. 3 (K·dt ≥ lag) is what makes the
-      target right; with ``id_delay`` set, it is D that must cover the lag and K can be shorter.
+      D = ``id_delay``, default ⌈``lag_s``/dt⌉. Seed Eq. 3 (K·dt ≥ lag) is what makes the target
+      right in DESIGN §6's reading (D = K); here it is D that covers the lag, and K (default 2) can
+      be shorter. ``id_delay = k_lag`` with K from Eq. 3 is the method as published.
 
-    Safeguards (not in the seed): regressors scaled to O(1) by ``disp_scale_m``; trace(P) limited;
-    updates gated on excitation; |Δu| ≤ ``du_max_m``; a health monitor (non-finite or large θ, or
-    rms(e) above ``health_ratio``·rms(K·dt·v), the error a K-step lag would give) ramps Δu to 0 and,
+    Safeguards (not in the seed; docs/osi.md lists them and which ones the published method needs):
+    P(0) small on the −Δu and e groups (``p0_ar_ratio``); regressors scaled to O(1) by
+    ``disp_scale_m``; each equation normalized by its velocity group (``normalize``); trace(P)
+    ratcheted (``trace_max``); updates gated on excitation; |Δu| ≤ min(``du_max_m``,
+    ``du_vel_factor``·max(K, D)·dt·peak|v|); a health monitor (non-finite or large θ, or rms(e) above
+    ``health_ratio``·rms(max(K, D)·dt·v), the error a lag that long would give) ramps Δu to 0 and,
     after ``reengage_s``, restarts identification from θ = 0 (at most ``max_reengage`` times).
 
     The Δu stored in the history, used in φ and in the target y, is the applied (bounded, ramped)
@@ -155,14 +177,6 @@ class OnlineSystemIdentification(Compensator):
 
     name = "osi"
     Params = OsiParams
-    # A run of stale (repeated) measurements is a feedback outage: e would ramp with the target and
-    # teach a false lag, so it is missing (e held, no identification from windows that contain it).
-    # One or two repeated samples are passed as they are: feedback one or two cycles late is a lag
-    # the loop really has (the displacement law acts on the same sample), identified like the rest
-    # of it. Treating them as missing too paused identification for a whole window each; with 30 %
-    # of cycles late by 1-2 (a busy VM) OSI made no update at all (docs/osi.md).
-    STALE_MEASUREMENT_IS_MISSING = True
-    STALE_CYCLES_PASSED = 2
     DIAGNOSTIC_KEYS = ("delta_u_m", "healthy", "gain", "theta_norm", "cov_trace", "est_delay_s",
                        "rms_e_m", "rms_e_uncomp_m", "updates", "gated", "fallbacks", "nan_inputs")
 
@@ -183,7 +197,7 @@ class OnlineSystemIdentification(Compensator):
         self._trace_max = float(p.trace_max)
         # D: how long a sample waits for the residual that judges it; the lag it must cover is
         # max(K, D) sub-steps (the bound on delta_u and the health threshold scale with it)
-        self._D = int(p.id_delay) or self._K
+        self._D = int(p.id_delay) or max(1, int(math.ceil(p.lag_s / self.dt_s - 1e-9)))
         self._lead_s = max(self._K, self._D) * self.dt_s
         self._du_vel = p.du_vel_factor * self._lead_s
         self._floor2 = (p.norm_floor_m / self._A) ** 2
@@ -230,6 +244,9 @@ class OnlineSystemIdentification(Compensator):
                               key=key, source="compensator 'osi'")
         return SosFilter(design(freq_hz))
 
+    def stale_cycles_passed(self) -> int:
+        return int(self.params.stale_cycles_passed)
+
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
         self._hist[:] = 0.0
@@ -257,7 +274,8 @@ class OnlineSystemIdentification(Compensator):
         self._gated = 0.0
 
     def _restart_identification(self) -> None:
-        """θ = 0 and P = p0·I (the seed's initial state)."""
+        """θ = 0 and P(0): p0 on the velocity group, p0·p0_ar_ratio on the −Δu and e groups."""
+        self._restarts = getattr(self, "_restarts", 0) + 1  # θ and P changed without an update
         self._theta_prev[:] = 0.0
         self._theta[:] = 0.0
         self._theta_blend[:] = 0.0
@@ -370,7 +388,7 @@ class OnlineSystemIdentification(Compensator):
             return
         p = self.params
         outcome = upd(self._hist, pos, self._D, self._nu, self._K, e / self._A, self._vscale, self._floor2,
-                      self._lam, p.gate_vel_m_per_s, self._peak_m, p.gate_disp_m,
+                      self.params.normalize, self._lam, p.gate_vel_m_per_s, self._peak_m, p.gate_disp_m,
                       self._state == _ENGAGED and n >= self._skip_until, self._trace_max, p.theta_max,
                       self._P, self._theta_f, self._theta_prev_f, self._theta_blend_f, self._dtheta_f,
                       self._phi_upd, self._Pphi)
@@ -409,7 +427,7 @@ class OnlineSystemIdentification(Compensator):
         y = -hist[pos - D, 0] + e / self._A  # (du(n-D) + e(n)) / A
         # normalized regression: weight 1/s^2 per equation (theta keeps its meaning)
         vgrp = phi_win[:, 1]
-        s_norm = math.sqrt(float(np.dot(vgrp, vgrp)) + self._floor2)
+        s_norm = math.sqrt(float(np.dot(vgrp, vgrp)) + self._floor2) if p.normalize else 1.0
         phi /= s_norm
         y /= s_norm
         P, Pphi, g, tmp = self._P, self._Pphi, self._gain_vec, self._tmp
@@ -452,10 +470,12 @@ class OnlineSystemIdentification(Compensator):
         return num / den
 
     def diagnostics(self) -> dict[str, float]:
-        # θ and P change only at parameter updates (every k_lag sub-steps): derive their figures then,
-        # not every cycle (this is called once per cycle for telemetry).
-        if getattr(self, "_diag_at", None) != (self._updates, self._fallbacks):
-            self._diag_at = (self._updates, self._fallbacks)
+        # θ and P change only at parameter updates, at a fallback (θ frozen at its blend) and at a
+        # restart of the identification (θ = 0, P = P(0)): derive their figures then, not every cycle
+        # (this is called once per cycle for telemetry).
+        key = (self._updates, self._fallbacks, self._restarts)
+        if getattr(self, "_diag_at", None) != key:
+            self._diag_at = key
             if self._k_figures is not None:
                 self._diag_cache = self._k_figures(self._theta_f, self._P, self._nu, self._K, self.dt_s)
             else:

@@ -73,8 +73,9 @@ def compare_markdown(result: Mapping[str, Any]) -> str:
     if ident:
         notes.append(f"anchors tuned by the sweep: delay {ident['delay_ms_at_target']:.2f} ms at the target's "
                      f"frequencies" + (", 3-pole model for model_based" if ident.get("model_based_params") else "")
-                     + (f"; OSI k_lag {ident['osi_k_lag']} from seed Eq. 3 (largest lag in the target's band "
-                        f"{ident['max_delay_ms_at_target']:.2f} ms)" if ident.get("osi_k_lag") else ""))
+                     + (f"; OSI identification delay {ident['osi_k_lag']} sub-steps from seed Eq. 3 "
+                        f"(largest lag in the target's band {ident['max_delay_ms_at_target']:.2f} ms)"
+                        if ident.get("osi_k_lag") else ""))
     verdict = verdict_text(rows)
     if verdict:
         notes.append(verdict)
