@@ -10,9 +10,10 @@ entries mutate the kernel and run that test with compilation on).
 
     python tools/mutation_check.py [--only NAME ...] [--list] [--markdown]
 
-The unmutated tree must pass every test list first. A mutant is *killed* when pytest fails (``-x``: at the first failing test, which is reported); it
-*survives* when every test passes. The file is restored in a ``finally`` even on Ctrl-C. Takes
-10-40 minutes on the project's VM (each surviving mutant runs its whole test list).
+The unmutated tree must pass every test list first. A mutant is *killed* when pytest fails (``-x``: at
+the first failing test, which is reported); it *survives* when every test passes. The file is restored
+in a ``finally`` even on Ctrl-C. Takes 10-40 minutes on the project's VM (each surviving mutant runs its
+whole test list).
 """
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ UNIT = "tests/unit/test_compensation_osi.py"
 CONTRACT = "tests/contract/test_compensators.py"
 OSI_TESTS = (EQUATIONS, UNIT, CONTRACT)
 JIT_TESTS = ("tests/unit/test_jit_kernels.py",)
-STALE_TESTS = ("tests/integration/test_ride_through.py::test_osi_gets_two_repeated_samples_as_they_are_and_longer_runs_as_missing",)
+STALE_TESTS = ("tests/integration/test_ride_through.py::"
+               "test_osi_gets_two_repeated_samples_as_they_are_and_longer_runs_as_missing",)
 
 # (name, file, original, broken, tests)
 MUTANTS: list[tuple[str, str, str, str, tuple[str, ...]]] = [

@@ -157,9 +157,9 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     overrides:
         Extra dotted-key overrides applied to every test definition (tests shorten the record).
     """
-    from controller.reports.report import build_comparison_report
     from controller.commands.runner import run_test
     from controller.config.testdef import load_test
+    from controller.reports.report import build_comparison_report
 
     t0 = time.monotonic()
     out = Path(out_dir) if out_dir is not None else Path(f"demo-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -263,8 +263,8 @@ def _check_machine(configs, *, inproc: bool, probe: bool, duration_s: float, rea
                    force: bool, say: Callable[[str], None]) -> dict[str, Any]:
     """The machine check before anything starts: facts, and in real time the probe of the case with
     the most work (the last compensated one: OSI with K 2 updates every second cycle) and its verdict."""
-    from controller.commands.machine_verdict import CANNOT
     from controller.commands.machine_probe import machine_check
+    from controller.commands.machine_verdict import CANNOT
 
     if inproc or not probe:
         check = machine_check(probe=False)

@@ -10,14 +10,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from controller.config.testdef import TestConfig, check_parts
+from controller.runtime.loop import ArrayTarget, ControlLoop, LoopResult, TargetSource
+from controller.runtime.safety import RUNNING, STATE_CODE
+from controller.runtime.telemetry import RunFolder, export_can_log, fault_events, read_telemetry
 from rths_common import jit, tomlconfig
 from rths_common.errors import ConfigError
 from rths_common.link import bus as busmod
 from rths_common.link.codec import Link, load_database
-from controller.runtime.loop import ArrayTarget, ControlLoop, LoopResult, TargetSource
-from controller.runtime.safety import STATE_CODE, RUNNING
-from controller.runtime.telemetry import RunFolder, export_can_log, fault_events, read_telemetry
-from controller.config.testdef import TestConfig, check_parts
 from rths_common.realtime import enter_realtime, leave_realtime, not_requested
 
 log = logging.getLogger(__name__)
@@ -135,8 +135,8 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
             "start_wall_time": time.time(), "python": platform.python_version(), "host": platform.node(),
             "numerical_kernels": jit.status()}
     if machine is None and cfg.test.clock == "realtime":
-        from controller.commands.machine_probe import MachineCheck
         from controller.commands.machine import read_facts
+        from controller.commands.machine_probe import MachineCheck
 
         machine = MachineCheck(facts=read_facts()).as_dict()
     if machine is not None:

@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
-from rths_common import jit
 from controller.compensation import _osi_kernels as kern
 from controller.compensation._discrete import SosFilter
 from controller.compensation.base import Compensator, _InputGuard
+from rths_common import jit
 from rths_common.errors import ConfigError
 from rths_common.tomlconfig import param
 

@@ -483,7 +483,8 @@ def _events_html(events: list, dt_s: float) -> str:
         detail = {k: v for k, v in e.items() if k not in ("kind", "wall_time", "t_s")}
         rows.append([_event_time(e, t0, dt_s), kind, _fmt(detail)])
         k = kind.lower()
-        classes.append("bad" if ("fault" in k or "abort" in k or detail.get("state") == "ABORT" or detail.get("rig_state") == "FAULT")
+        classes.append("bad" if ("fault" in k or "abort" in k or detail.get("state") == "ABORT"
+                                 or detail.get("rig_state") == "FAULT")
                        else "ind" if ("indicat" in k or "warn" in k) else "")
     out = _table(["t (s)", "kind", "detail"], rows, row_class=classes)
     if len(events) > MAX_EVENT_ROWS:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import time
 
-
 SPIN_SHARE = 0.65
 MIN_SLEEP_SHARE = 0.10
 WAKE_SLACK_S = 100e-6

@@ -14,7 +14,16 @@ import pytest
 from controller.config.testdef import SafetySection
 from controller.runtime.safety import STATE_CODE
 from controller.runtime.telemetry import read_events, read_telemetry
-from tests.conftest import MACHINE_ABORTS, REPO, EndedBeforeRunning, program, run_abort_reason, start, wait_ready, wait_running
+from tests.conftest import (
+    MACHINE_ABORTS,
+    REPO,
+    EndedBeforeRunning,
+    program,
+    run_abort_reason,
+    start,
+    wait_ready,
+    wait_running,
+)
 
 pytestmark = pytest.mark.integration
 

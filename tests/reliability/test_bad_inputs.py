@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomli_w
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from rths_common.errors import RthsError
 from tests.conftest import REPO, program
@@ -241,8 +242,8 @@ _record_lines = st.lists(st.one_of(
 @given(lines=_record_lines, units=st.sampled_from(["g", "m/s2", "cm/s2", "furlong"]))
 @settings(max_examples=300, deadline=None, database=None)
 def test_record_parsers_give_record_errors(lines, units):
-    from controller.substructure.ground_motions import parse_at2, parse_two_column
     from controller.config.targets import parse_displacement_text
+    from controller.substructure.ground_motions import parse_at2, parse_two_column
 
     _only_project_errors(parse_two_column, lines, units=units, source="fuzz")
     _only_project_errors(parse_at2, ["PEER", "title", "UNITS OF G", "NPTS= 4, DT= 0.01 SEC"] + lines,
@@ -257,8 +258,8 @@ def test_record_parsers_give_record_errors(lines, units):
 @given(raw=st.binary(max_size=200))
 @settings(max_examples=100, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 def test_record_files_of_random_bytes_give_record_errors(raw, tmp_path):
-    from controller.substructure.ground_motions import read_at2, read_two_column
     from controller.config.targets import read_displacement_file
+    from controller.substructure.ground_motions import read_at2, read_two_column
 
     path = tmp_path / "record.txt"
     path.write_bytes(raw)
@@ -329,8 +330,8 @@ def test_rths_ping_broken_dbc_exits_2(tmp_path, hub_port):
     (TRACKING, {"compensation.params": [1, 2]}),     # a list for a table
 ])
 def test_found_by_fuzzing(base, edit, tmp_path):
-    from rths_common.errors import ConfigError
     from controller.config.testdef import load_test
+    from rths_common.errors import ConfigError
     from rths_common.tomlconfig import set_dotted
 
     doc = tomllib.loads(base.read_text())

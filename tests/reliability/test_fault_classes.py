@@ -22,8 +22,14 @@ import numpy as np
 import pytest
 
 from controller.runtime.safety import STATE_CODE
-from tests.reliability.conftest import (RELAXED, RIG_RELAXED, assert_folder_intact, assert_valve_null,
-                                       environmental_abort, two_process_run)
+from tests.reliability.conftest import (
+    RELAXED,
+    RIG_RELAXED,
+    assert_folder_intact,
+    assert_valve_null,
+    environmental_abort,
+    two_process_run,
+)
 
 pytestmark = pytest.mark.reliability
 

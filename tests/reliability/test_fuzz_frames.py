@@ -21,8 +21,14 @@ import sys
 import pytest
 
 from tests.conftest import REPO
-from tests.reliability.conftest import (HYBRID, RIG_RELAXED, TRACKING, assert_folder_intact,
-                                       assert_valve_null, two_process_run)
+from tests.reliability.conftest import (
+    HYBRID,
+    RIG_RELAXED,
+    TRACKING,
+    assert_folder_intact,
+    assert_valve_null,
+    two_process_run,
+)
 
 pytestmark = pytest.mark.reliability
 
@@ -83,7 +89,8 @@ def test_flood_at_bus_speed_is_counted_and_ridden_through(hub_port, tmp_path, lo
     pad = ("--set", f"hybrid.pad_s={2.0 * flood_s + 3.0:.1f}")
     flood: dict = {}
     run = two_process_run(tmp_path, ctl_args=("--set", 'test.clock="lockstep"', *pad), test=HYBRID,
-                          rig_args=("--clock", "lockstep"), rig_first=True, during=_flood_during(flood, count=count, seed=11, mix=NOISE_MIX,
+                          rig_args=("--clock", "lockstep"), rig_first=True,
+                          during=_flood_during(flood, count=count, seed=11, mix=NOISE_MIX,
                                                messages="RTHS_Control,RIG_Status,RIG_Hydraulics"),
                           timeout_s=4 * flood_s + 120)
     m = run.metrics

@@ -22,9 +22,13 @@ import numpy as np
 import pytest
 
 from rig_sim.config import default_rig_config
-
-from tests.reliability.conftest import (RELAXED, assert_folder_intact, assert_valve_null, environmental_abort,
-                                       two_process_run)
+from tests.reliability.conftest import (
+    RELAXED,
+    assert_folder_intact,
+    assert_valve_null,
+    environmental_abort,
+    two_process_run,
+)
 
 pytestmark = pytest.mark.reliability
 
@@ -136,8 +140,8 @@ def test_lockstep_controller_ends_promptly_after_its_rig_is_killed(hub_port, tmp
         rig.send_signal(signal.SIGKILL)
         timing["killed"] = time.monotonic()
 
-    run = two_process_run(tmp_path, ctl_args=("--set", 'test.clock="lockstep"', "--set", "safety.feedback_timeout_s=0.02",
-                                                         "--set", "hybrid.pad_s=20"),
+    run = two_process_run(tmp_path, ctl_args=("--set", 'test.clock="lockstep"',
+                                              "--set", "safety.feedback_timeout_s=0.02", "--set", "hybrid.pad_s=20"),
                           rig_args=("--clock", "lockstep"), during=kill_rig, timeout_s=120)
     ended_after_s = time.monotonic() - timing["killed"]
     m = run.metrics

@@ -20,8 +20,14 @@ import time
 import numpy as np
 import pytest
 
-from tests.reliability.conftest import (HYBRID, assert_folder_intact, assert_valve_null, environmental_abort,
-                                       rss_kb, two_process_run)
+from tests.reliability.conftest import (
+    HYBRID,
+    assert_folder_intact,
+    assert_valve_null,
+    environmental_abort,
+    rss_kb,
+    two_process_run,
+)
 
 pytestmark = pytest.mark.reliability
 
