@@ -138,7 +138,7 @@ def decode(buf: bytearray, size: int, channel: str, own_id: int) -> can.Message 
     if entry is None or size != entry[0] or can_id >= entry[1]:
         return diagnose(buf, size) or "length"  # pragma: no branch - diagnose names every miss
     _, _, n, ext, remote, err, fd, brs, esi = entry
-    if _POSITIONAL:  # a third of the time of keyword arguments (2.8 -> 0.9 us here)
+    if _POSITIONAL:  # positional arguments: a third of the time of keywords (docs/hostbus.md)
         return _Message(ts, can_id, ext, remote, err, channel, n, buf[_HDR:size], fd, sender != own_id,
                         brs, esi)
     return _Message(timestamp=ts, arbitration_id=can_id, is_extended_id=ext, is_remote_frame=remote,  # pragma: no cover
