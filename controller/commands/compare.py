@@ -60,8 +60,7 @@ from rths_common.tomlconfig import from_mapping, set_dotted
 
 log = logging.getLogger(__name__)
 
-# the scenario (controller/config/compare_scenario.py) and the table (controller/reports/compare_report.py)
-# are re-exported: a comparison is loaded, run and printed through this module
+# re-exported: a comparison is loaded (config/compare_scenario), run and printed (reports/compare_report) here
 __all__ = ["CompareSection", "CompensatorSpec", "Scenario", "load_scenario", "parse_compensator_spec",
            "default_specs", "identify_loop", "anchor_params", "run_compare", "compare_markdown", "verdict_text",
            "window_j2_pct", "replay_step_time_us"]
