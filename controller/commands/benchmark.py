@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controller.reports.numbers import fmt_number
+
 __all__ = ["BENCHMARK_SCENARIO", "run_benchmark", "benchmark_markdown", "perturbed_rig_toml"]
 
 BENCHMARK_SCENARIO = "hybrid_benchmark_elcentro40.toml"
@@ -78,11 +80,11 @@ def run_benchmark(*, compensators: Sequence[str] | None = None, perturbed: int =
         Compensator name -> parameters replacing its defaults (e.g. ``{"polynomial":
         {"delay_s": 0.025}}``); checked before the first run.
     """
-    from controller.compensation import REGISTRY
     from controller.commands.demo import scenario_path
-    from rths_common.errors import ConfigError
     from controller.commands.runner import run_test
+    from controller.compensation import REGISTRY
     from controller.config.testdef import load_test
+    from rths_common.errors import ConfigError
 
     names = list(compensators) if compensators else list(REGISTRY)
     for n in names:
@@ -153,20 +155,15 @@ def run_benchmark(*, compensators: Sequence[str] | None = None, perturbed: int =
                        "run_dir": str(run_dir) if tmp is None else None}
                 row.update({k: rths.get(k) for k in J_KEYS})
                 rows.append(row)
-                say(f"    {row['final_state']}: J1 {_f(row['J1_ms'])} ms, J2 {_f(row['J2_pct'])} % "
-                    f"(floor {_f(row['J2_noise_floor_pct'])} %), J4 {_f(row['J4_pct'])} %  [{wall:.1f} s]")
+                say(f"    {row['final_state']}: J1 {fmt_number(row['J1_ms'])} ms, J2 {fmt_number(row['J2_pct'])} % "
+                    f"(floor {fmt_number(row['J2_noise_floor_pct'])} %), J4 {fmt_number(row['J4_pct'])} %  "
+                    f"[{wall:.1f} s]")
     finally:
         if tmp is not None:
             tmp.cleanup()
     return {"problem": "vRTHS benchmark (Silva et al. 2020), case 1", "record": record or "elcentro",
             "scale": scale, "rate_hz": base_cfg.test.rate_hz, "plants": [p for p, _ in plants],
             "compensators": names, "params": params, "rows": rows, "wall_time_s": time.monotonic() - t0}
-
-
-def _f(v: Any, spec: str = ".2f") -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "–"
-    return format(v, spec) if isinstance(v, (int, float)) else str(v)
 
 
 def benchmark_markdown(result: dict[str, Any]) -> str:
@@ -182,8 +179,8 @@ def benchmark_markdown(result: dict[str, Any]) -> str:
         if state != "DONE":
             frac = r.get("completed_fraction")
             state = f"ABORT ({r['abort_reason']}" + (f", {100 * frac:.0f} %)" if frac is not None else ")")
-        cells = [r["plant"], r["compensator"], state, _f(r["J1_ms"]), _f(r["J2_pct"]),
-                 _f(r["J2_noise_floor_pct"])] + [_f(r[k]) for k in J_KEYS[2:]]
+        cells = [r["plant"], r["compensator"], state, fmt_number(r["J1_ms"]), fmt_number(r["J2_pct"]),
+                 fmt_number(r["J2_noise_floor_pct"])] + [fmt_number(r[k]) for k in J_KEYS[2:]]
         lines.append("| " + " | ".join(cells) + " |")
     if len(result["plants"]) > 1:
         lines += ["", "Over all plants (nominal + perturbed): J2 and J4 mean / worst, runs that reached DONE",

@@ -22,31 +22,26 @@ the lockstep clock (fast; used by the tests).
 from __future__ import annotations
 
 import importlib.resources
-import os
-import signal
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controller.commands.rigproc import start_rig, stop_rig
+from controller.runtime.safety import machine_caused_abort
 from rths_common.errors import RthsError
 
 __all__ = ["DEMO_CASES", "DemoCase", "run_demo", "scenario_path", "scenario_names", "format_summary"]
 
-RIG_READY_TIMEOUT_S = 30.0
 # A shared VM stalls both processes for 10–80 ms now and then (DESIGN §5: design for it). The demo
 # rides through such stalls instead of aborting on them: feedback may be missing for up to 100 cycles
 # (default 4) and the simulated rig's watchdog waits 200 ms (default 20 ms). Real tests keep the
 # defaults of their test file and rig file.
 DEMO_SAFETY = {"safety.feedback_timeout_cycles": 100, "safety.feedback_timeout_s": 0.25}
 DEMO_RIG_WATCHDOG_S = 0.2
-# Aborts that say nothing about the test itself (the machine stalled the processes); the demo runs
-# such a case once more if its time budget allows, and says so. Instability aborts are never retried.
-INFRASTRUCTURE_ABORTS = frozenset(("feedback_timeout", "rig_fault", "overrun_streak", "rig_not_ready"))
+# A case aborted by the machine (controller.runtime.safety.machine_caused_abort) runs once more if the
+# time budget allows, and says so. Instability aborts are never retried.
 DEMO_BUDGET_S = 240.0  # three cases of ~45 s each plus rig start-ups leave room for one retry
-RIG_STOP_TIMEOUT_S = 15.0
 HEADLINE_KEYS = ("J1_ms", "J2_pct", "J3_pct", "J4_pct", "J5_pct", "J6_pct", "J7_pct", "J8_pct", "J9_pct")
 
 
@@ -113,54 +108,6 @@ class DemoResult:
                 "problems": self.problems, "machine": self.machine}
 
 
-# ------------------------------------------------------------------------------------- the rig
-
-def _start_rig(bus_args: Sequence[str], log_path: Path, say: Callable[[str], None],
-               env: dict[str, str] | None = None) -> subprocess.Popen:
-    """``rig-sim run`` (real time) with ``bus_args``; returns once it printed its ready line.
-
-    ``env``: extra environment variables (e.g. ``RTHS_HUB_RT=0`` for a hub the rig starts)."""
-    cmd = [sys.executable, "-m", "rig_sim", "run", *bus_args]
-    say(f"starting the rig simulator: {' '.join(cmd[1:])} (log: {log_path})")
-    log = open(log_path, "w")  # noqa: SIM115 - closed by the caller through proc.log_file
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True, env={**os.environ, **(env or {})})
-    proc.log_file = log  # type: ignore[attr-defined]
-    deadline = time.monotonic() + RIG_READY_TIMEOUT_S
-    while time.monotonic() < deadline:
-        text = log_path.read_text(errors="replace")
-        for line in text.splitlines():
-            if "ready" in line:
-                say(line.strip())
-                return proc
-        if proc.poll() is not None:
-            log.close()
-            raise DemoError(f"rig-sim exited with status {proc.returncode} before it was ready:\n"
-                            + log_path.read_text(errors="replace")[-2000:])
-        time.sleep(0.05)
-    _stop_rig(proc)
-    raise DemoError(f"rig-sim printed no ready line within {RIG_READY_TIMEOUT_S:g} s (log: {log_path})")
-
-
-def _stop_rig(proc: subprocess.Popen | None) -> int | None:
-    """SIGTERM (the rig nulls its valve and exits), SIGKILL if it does not within the timeout."""
-    if proc is None:
-        return None
-    try:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=RIG_STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=5)
-    finally:
-        log = getattr(proc, "log_file", None)
-        if log is not None:
-            log.close()
-    return proc.returncode
-
-
 # ------------------------------------------------------------------------------------- the demo
 
 def _case_summary(case: DemoCase, run_dir: Path, metrics: dict[str, Any]) -> dict[str, Any]:
@@ -170,21 +117,13 @@ def _case_summary(case: DemoCase, run_dir: Path, metrics: dict[str, Any]) -> dic
         "label": case.label, "scenario": case.scenario, "compensator": metrics.get("compensator"),
         "run_dir": str(run_dir), "final_state": metrics.get("final_state"),
         "abort_reason": metrics.get("abort_reason"), "abort_detail": metrics.get("abort_detail"),
+        "rig_first_fault": metrics.get("rig_first_fault"),
         "completed_fraction": rths.get("completed_fraction"),
         "J": {k: rths.get(k) for k in HEADLINE_KEYS},
         "J2_noise_floor_pct": rths.get("J2_noise_floor_pct", tr.get("J2_noise_floor_pct")),
         "loop_area": rths.get("loop_area"),
         "period_error_p99_us": ((metrics.get("timing") or {}).get("period_error_us") or {}).get("p99"),
     }
-
-
-def _machine_abort(summary: dict[str, Any]) -> bool:
-    """An abort caused by the machine (stalls), not by the test (instability, limits)."""
-    reason = summary.get("abort_reason")
-    if reason == "rig_fault":  # the rig's limits are test outcomes; its watchdog is a stall
-        detail = str(summary.get("abort_detail") or "")
-        return "WATCHDOG" in detail or "LOCKSTEP_TIMEOUT" in detail
-    return reason in INFRASTRUCTURE_ABORTS
 
 
 def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realtime_privileges: bool = True,
@@ -218,9 +157,9 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     overrides:
         Extra dotted-key overrides applied to every test definition (tests shorten the record).
     """
-    from controller.reports.report import build_comparison_report
     from controller.commands.runner import run_test
     from controller.config.testdef import load_test
+    from controller.reports.report import build_comparison_report
 
     t0 = time.monotonic()
     out = Path(out_dir) if out_dir is not None else Path(f"demo-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -262,7 +201,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
             rig = None
             try:
                 if not inproc:  # a fresh rig per case: no state (or latched FAULT) carries over
-                    rig = _start_rig(rig_args, out / f"rig-sim-{i}-{attempt}.log", say, env=rig_env)
+                    rig = start_rig(rig_args, out / f"rig-sim-{i}-{attempt}.log", say, env=rig_env)
                     result.rig = f"rig-sim run (real time, one process per case) on {spec.describe()}"
                     result.rig_pids.append(rig.pid)
                 progress, close = progress_factory(case.label) if progress_factory else (None, lambda: None)
@@ -274,7 +213,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
                 finally:
                     close()
             finally:
-                code = _stop_rig(rig)
+                code = stop_rig(rig)
                 if rig is not None:
                     say(f"rig simulator stopped (exit status {code})")
             summary = _case_summary(case, run_dir, metrics)
@@ -284,7 +223,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
                                         if state != "DONE" else ""))
             took = time.monotonic() - t_case
             left = DEMO_BUDGET_S - (time.monotonic() - t0) - took * (len(configs) - i)
-            if (state != "DONE" and _machine_abort(summary) and attempt == 1
+            if (state != "DONE" and machine_caused_abort(summary) and attempt == 1
                     and left > took and not (stop is not None and stop.is_set())):
                 note = (f"{case.label}: attempt 1 aborted by the machine, not the test "
                         f"({summary['abort_reason']}: {summary['abort_detail']}); ran it again")
@@ -324,8 +263,8 @@ def _check_machine(configs, *, inproc: bool, probe: bool, duration_s: float, rea
                    force: bool, say: Callable[[str], None]) -> dict[str, Any]:
     """The machine check before anything starts: facts, and in real time the probe of the case with
     the most work (the last compensated one: OSI with K 2 updates every second cycle) and its verdict."""
-    from controller.commands.machine_verdict import CANNOT
     from controller.commands.machine_probe import machine_check
+    from controller.commands.machine_verdict import CANNOT
 
     if inproc or not probe:
         check = machine_check(probe=False)

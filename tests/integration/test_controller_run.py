@@ -11,10 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.config.testdef import SafetySection
 from controller.runtime.safety import STATE_CODE
 from controller.runtime.telemetry import read_events, read_telemetry
-from controller.config.testdef import SafetySection
-from tests.conftest import MACHINE_ABORTS, REPO, EndedBeforeRunning, program, run_abort_reason, start, wait_ready, wait_running
+from tests.conftest import (
+    MACHINE_ABORTS,
+    REPO,
+    EndedBeforeRunning,
+    program,
+    run_abort_reason,
+    start,
+    wait_ready,
+    wait_running,
+)
 
 pytestmark = pytest.mark.integration
 

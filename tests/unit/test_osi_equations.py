@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from controller.compensation import create
-from controller.compensation.toy import ToyActuator, earthquake_like_target
+from tests.kits.toy import ToyActuator, earthquake_like_target
 
 DT_S = 1e-3
 

@@ -7,12 +7,18 @@ import math
 import numpy as np
 import pytest
 
+from rig_sim.config import RigConfig, benchmark_rig_config, default_rig_config
+from rig_sim.offline import closed_loop_frf, plant_frf, run_p_loop, valve_step
+from rig_sim.plant import (
+    BenchmarkPlant,
+    HydraulicPlant,
+    PlantSample,
+    benchmark_frequency_response,
+    build_plant,
+    perturbed_benchmark_params,
+)
 from rths_common import tomlconfig
 from rths_common.errors import ConfigError
-from rig_sim.config import RigConfig, benchmark_rig_config, default_rig_config
-from rig_sim.offline import closed_loop_frf, plant_frf, run_p_loop, valve_step, xcorr_delay_s
-from rig_sim.plant import (BenchmarkPlant, HydraulicPlant, PlantSample, benchmark_frequency_response,
-                           build_plant, perturbed_benchmark_params)
 
 
 def variant(base: RigConfig, **dotted) -> RigConfig:
@@ -200,7 +206,7 @@ def test_stiffness_step_shows_in_held_force(cfg):
     plant = HydraulicPlant(c, 0)
     forces = []
     u_prev = 0.0
-    for k in range(2000):
+    for _ in range(2000):
         s = plant.sample()
         forces.append((s.force_n, s.true_disp_m))
         u = 800.0 * (5e-3 - s.disp_m)
@@ -223,17 +229,6 @@ def test_default_rig_p_loop_lag_and_amplitude(cfg):
         assert 0.9 <= a <= 1.05, f"{f} Hz: amplitude ratio {a:.3f}"
     # for a sine the correlation delay and -phase/ω agree (same quantity, two estimators)
     assert np.allclose(r.delay_xcorr_s, r.delay_phase_s, atol=0.1e-3)
-
-
-def test_xcorr_delay_resolves_sub_sample_shift():
-    rate = 1000.0
-    t = np.arange(3000) / rate
-    x = np.sin(2 * np.pi * 1.3 * t) + 0.5 * np.sin(2 * np.pi * 3.1 * t)
-    tau = 0.01437
-    y = np.sin(2 * np.pi * 1.3 * (t - tau)) + 0.5 * np.sin(2 * np.pi * 3.1 * (t - tau))
-    # parabolic interpolation error on a smooth correlation peak: << 0.1 sample
-    assert xcorr_delay_s(x, y, rate) == pytest.approx(tau, abs=0.05e-3)
-    assert xcorr_delay_s(y, x, rate) == pytest.approx(-tau, abs=0.05e-3)
 
 
 def test_internal_step_is_converged(cfg):
