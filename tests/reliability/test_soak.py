@@ -22,6 +22,7 @@ import pytest
 
 from tests.reliability.conftest import (
     HYBRID,
+    TRACKING,
     assert_folder_intact,
     assert_valve_null,
     environmental_abort,
@@ -63,10 +64,16 @@ def summarize(samples: list, warmup_s: float, loop_end_wall: float) -> dict:
 
 @pytest.mark.timeout(1800)  # the long form runs 10 minutes
 def test_soak_memory_stays_flat(hub_port, tmp_path, long_form):
+    # The long form soaks the hybrid test. The CI form soaks the 1 Hz sine under the P loop: beside a
+    # load, this VM's 100 ms quota stalls (docs/machine.md) made the short hybrid run lose control once
+    # (force limit at 2.2 s) - a real loss of control, which a memory test must neither hide by a retry
+    # nor fail on.
     if long_form:
+        test = HYBRID
         sets, warmup_s, planned_s = ("--set", "hybrid.duration_s=32", "--set", "hybrid.pad_s=569"), 60.0, 600.0
     else:
-        sets, warmup_s, planned_s = ("--set", "hybrid.duration_s=15", "--set", "hybrid.pad_s=5"), 6.0, 20.0
+        test = TRACKING
+        sets, warmup_s, planned_s = ("--set", "target.duration_s=20"), 6.0, 20.0
     samples: list = []
 
     def spoiled(run):
@@ -79,11 +86,12 @@ def test_soak_memory_stays_flat(hub_port, tmp_path, long_form):
     # scheduler stalls (one long soak aborted after 121 s on a 50-cycle stall)
     soak_relaxed = ("--set", "safety.feedback_timeout_cycles=1000", "--set", "safety.feedback_timeout_s=2.0",
                     "--set", "safety.max_tracking_error_m=0.05")  # conftest.RELAXED says why
-    run = two_process_run(tmp_path, test=HYBRID, ctl_args=(*soak_relaxed, *sets), rig_args=("--watchdog", "1.0"),
+    run = two_process_run(tmp_path, test=test, ctl_args=(*soak_relaxed, *sets), rig_args=("--watchdog", "1.0"),
                           during=_sampler(samples), timeout_s=planned_s + 120,
                           retry_if=None if long_form else spoiled)
     m = run.metrics
     assert m is not None, run.ctl_stderr[-3000:]
+    assert m["final_state"] == "DONE", m.get("abort_detail")  # before the summary, which needs a whole run
     end = next(e["wall_time"] for e in run.events() if e["kind"] == "state" and e.get("state") in ("DONE", "ABORT"))
     summary = summarize(samples, warmup_s, end)
     summary.update({"planned_s": planned_s, "running_cycles": m["running_cycles"],
