@@ -256,8 +256,11 @@ def test_controller_killed_rig_nulls_valve_and_faults_within_watchdog_plus_3_per
           f"{budget_s * 1e3:.1f} ms + hub allowance {allowance_s * 1e3:.2f} ms; median command -> "
           f"feedback {np.median(latency) * 1e3:.2f} ms); rig-measured silence "
           f"{report['watchdog_silence_s'] * 1e3:.2f} ms")
-    assert SAFETY.watchdog_timeout_s - allowance_s <= silence_s <= budget_s + allowance_s, \
-        (silence_s, budget_s, allowance_s)
+    # Never early: the rig's own measure of the silence (its clock, no hub in it). At the listener the
+    # last command can itself arrive late (seen: 94.1 ms against 100 - 3.1 ms in a CI run), so the
+    # listener's figure bounds only the late side.
+    assert report["watchdog_silence_s"] >= SAFETY.watchdog_timeout_s, report["watchdog_silence_s"]
+    assert silence_s <= budget_s + allowance_s, (silence_s, budget_s, allowance_s)
     # the rig's own measure of the silence when it tripped (no hub in it)
     assert SAFETY.watchdog_timeout_s < report["watchdog_silence_s"] <= budget_s, report["watchdog_silence_s"]
 
