@@ -11,9 +11,9 @@ from typing import Any, Callable
 import numpy as np
 
 from controller.config.testdef import TestConfig, check_parts
+from controller.reports import run_metrics
 from controller.runtime.loop import ArrayTarget, ControlLoop, LoopResult, TargetSource
-from controller.runtime.safety import RUNNING, STATE_CODE
-from controller.runtime.telemetry import RunFolder, export_can_log, fault_events, read_telemetry
+from controller.runtime.telemetry import RunFolder, export_can_log, read_telemetry
 from rths_common import jit, tomlconfig
 from rths_common.errors import ConfigError
 from rths_common.link import bus as busmod
@@ -47,65 +47,22 @@ def build_source(cfg: TestConfig, base_dir: Path | None) -> TargetSource:
     return build_hybrid_source(cfg, base_dir)
 
 
-def _pct(values: np.ndarray, qs=(50, 99, 99.9)) -> dict[str, float]:
-    if values.size == 0:
-        return {"p50": float("nan"), "p99": float("nan"), "p999": float("nan"), "max": float("nan")}
-    p = np.percentile(values, qs)
-    return {"p50": float(p[0]), "p99": float(p[1]), "p999": float(p[2]), "max": float(values.max())}
-
-
 def compute_metrics(cfg: TestConfig, tel: np.ndarray, result: LoopResult | None, link_stats: dict | None,
                     source: TargetSource | None = None, noise_rms_m: float | None = None) -> dict[str, Any]:
-    """metrics.json from the telemetry of a run (also used by ``rths report`` on a killed run)."""
-    from controller.reports import metrics as mt
+    """metrics.json of a run that ended (the report of a killed run calls the same function)."""
+    outcome = None if result is None else {
+        "final_state": result.final_state, "abort_reason": result.abort_reason, "abort_detail": result.abort_detail,
+        "rig_first_fault": result.rig_first_fault, "indications": result.indications, "events": result.events,
+        "stalls": result.stalls, "injection": result.injection}
+    return run_metrics.compute_metrics(metrics_header(cfg), tel, dt_s=1.0 / cfg.test.rate_hz,
+                                       late_fraction=cfg.safety.late_fraction, outcome=outcome,
+                                       link_stats=link_stats, source=source, noise_rms_m=noise_rms_m)
 
-    dt = 1.0 / cfg.test.rate_hz
-    running = tel[tel["state"] == STATE_CODE[RUNNING]]
-    out: dict[str, Any] = {"test": cfg.test.name, "kind": cfg.test.kind, "rate_hz": cfg.test.rate_hz,
-                           "clock": cfg.test.clock, "compensator": cfg.compensation.name,
-                           "control_law": cfg.control.law, "cycles": int(len(tel)),
-                           "running_cycles": int(len(running))}
-    if len(running) > 10:
-        target = running["target_m"]
-        measured = running["measured_m"]
-        ok = np.isfinite(measured)
-        tr = mt.tracking_metrics(target[ok], measured[ok], dt)
-        if noise_rms_m:
-            tr["J2_noise_floor_pct"] = mt.j2_noise_floor_pct(noise_rms_m, target[ok])
-        out["tracking"] = tr
-    period = tel["period_us"][1:].astype(float)
-    period = period[period > 0]
-    nominal_us = dt * 1e6
-    late = tel["lateness_us"].astype(float)
-    out["timing"] = {
-        "nominal_period_us": nominal_us,
-        "period_error_us": _pct(np.abs(period - nominal_us)),
-        "lateness_us": _pct(late),
-        "compute_us": _pct(tel["compute_us"].astype(float)),
-        "missed_cycles": int(np.sum(late > cfg.safety.late_fraction * nominal_us)),
-        "late_over_0_5ms": int(np.sum(late > 500.0)),
-        "cycles": int(len(tel)),
-    }
-    if link_stats is not None:
-        out["frames"] = {"sent": link_stats["sent"], "received": link_stats["received_total"],
-                         "classes": link_stats["classes"], "lost_frames": link_stats["lost_frames"]}
-    if result is not None:
-        out["final_state"] = result.final_state
-        out["abort_reason"] = result.abort_reason
-        out["abort_detail"] = result.abort_detail
-        out["rig_first_fault"] = result.rig_first_fault
-        out["indications"] = result.indications
-        out["faults"] = fault_events(result.events)
-    if source is not None and hasattr(source, "metrics"):
-        out["rths"] = source.metrics(running)
-    if result is not None and (result.stalls or result.injection):
-        from controller.reports.ridethrough import stall_metrics
 
-        arrays = source.arrays() if source is not None and hasattr(source, "arrays") else None
-        out["ride_through"] = stall_metrics(tel, result.events, dt, substructure=arrays,
-                                            injection=result.injection)
-        out["ride_through"]["stalls_total"] = result.stalls
-    return out
+def metrics_header(cfg: TestConfig) -> dict[str, Any]:
+    """The first keys of metrics.json: what test ran, how."""
+    return {"test": cfg.test.name, "kind": cfg.test.kind, "rate_hz": cfg.test.rate_hz, "clock": cfg.test.clock,
+            "compensator": cfg.compensation.name, "control_law": cfg.control.law}
 
 
 def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None, base_dir: Path | None,

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["MISSING", "fmt_number", "percentiles"]
+__all__ = ["MISSING", "fmt_number", "fmt_value", "percentiles"]
 
 MISSING = "–"
 
@@ -30,6 +30,20 @@ def fmt_number(value: Any, spec: str = ".2f") -> str:
     if isinstance(value, (int, float, np.integer, np.floating)):
         return format(value, spec) if math.isfinite(value) else MISSING
     return str(value)
+
+
+def fmt_value(value: Any, spec: str = ".4g") -> str:
+    """A report cell: :func:`fmt_number` for one number, integers exact, lists and tables item by item.
+
+    A list reads ``a, b, c``; a mapping ``key=value; key=value`` (an event's details).
+    """
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return str(int(value))
+    if isinstance(value, (list, tuple)):
+        return ", ".join(fmt_value(x, spec) for x in value)
+    if isinstance(value, dict):
+        return "; ".join(f"{k}={fmt_value(x, spec)}" for k, x in value.items())
+    return fmt_number(value, spec)
 
 
 def _quantile_pct(key: str) -> float:

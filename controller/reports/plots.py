@@ -302,7 +302,7 @@ def timing_histograms(path: PathArg, lateness_us: npt.ArrayLike, compute_us: npt
 
 
 def phase_plane(path: PathArg, target_m: Signals, measured_m: Signals, *, labels: Sequence[str] | None = None,
-                loop_areas: Sequence[float] | None = None, title: str = "") -> Path:
+                loop_areas: Sequence[float | None] | None = None, title: str = "") -> Path:
     """Measured vs target displacement (seed Fig. 6): a lagging actuator draws a loop, a matched one a line.
 
     ``target_m`` and ``measured_m`` may be lists, one pair per run (e.g. without and with compensation).
@@ -320,8 +320,9 @@ def phase_plane(path: PathArg, target_m: Signals, measured_m: Signals, *, labels
     for k, (x, m, lab) in enumerate(zip(xs, ms, labs)):
         n = min(x.size, m.size)
         s = _stride(n)
-        if loop_areas is not None and loop_areas[k] is not None and np.isfinite(loop_areas[k]):
-            lab = f"{lab} (loop area {loop_areas[k]:+.3g})"
+        area = loop_areas[k] if loop_areas is not None else None
+        if area is not None and np.isfinite(area):
+            lab = f"{lab} (loop area {area:+.3g})"
         ax.plot(_mm(x[:n:s]), _mm(m[:n:s]), color=COLORS[k % len(COLORS)], lw=0.7, label=lab,
                 alpha=0.9 if k == 0 else 0.8)
         both = np.concatenate([x[:n], m[:n]])

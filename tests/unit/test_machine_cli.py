@@ -189,7 +189,7 @@ def test_rig_sim_run_asks_for_real_time_by_default(tmp_path, capsys, keep_signal
 
 
 def test_report_shows_the_machine_and_real_time_rows():
-    from controller.reports.report import _machine_rows
+    from controller.reports.html_parts import machine_rows as _machine_rows
 
     rows = dict(_machine_rows({
         "machine": {"verdict": {"headline": "MARGINAL", "reasons": ["compute p50 271 us > 150 us"]},

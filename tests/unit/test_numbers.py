@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.reports.numbers import MISSING, fmt_number, percentiles
+from controller.reports.numbers import MISSING, fmt_number, fmt_value, percentiles
 
 
 @pytest.mark.parametrize("value", [None, math.nan, math.inf, -math.inf, np.float64("nan")])
@@ -36,3 +36,10 @@ def test_an_empty_sample_has_nan_percentiles():
 def test_an_unknown_key_is_an_error_that_names_it(key):
     with pytest.raises(ValueError, match=repr(key)):
         percentiles([1.0, 2.0], ("p50", key))
+
+
+def test_a_report_cell_keeps_integers_exact_and_formats_lists_and_tables_item_by_item():
+    assert fmt_value(123456789) == "123456789" and fmt_value(np.int64(-4)) == "-4"
+    assert fmt_value(2.0 / 3.0) == "0.6667" and fmt_value(True) == "yes"
+    assert fmt_value([1.5, None, math.nan]) == f"1.5, {MISSING}, {MISSING}"
+    assert fmt_value({"state": "ABORT", "cycle": 12, "t_s": 0.0125}) == "state=ABORT; cycle=12; t_s=0.0125"

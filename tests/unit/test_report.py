@@ -184,7 +184,9 @@ def test_killed_run_with_cut_telemetry(runs):
     assert tr["J2_pct"] == pytest.approx(200 * math.sin(math.pi * FREQ_HZ * tau), rel=0.03)
     assert f"{tr['J2_pct']:.4g}" in html
     assert data.metrics["final_state"] == "RAMP_OUT"  # the state of the last complete record
-    assert data.metrics["frames"] == {"sent": N_CYCLES, "received": N_CYCLES}
+    frames = data.metrics["frames"]  # the runner's counters, rebuilt from frames.bin by the link's classifier
+    assert frames["sent"]["RTHS_Control"] == sum(frames["sent"].values()) == N_CYCLES  # 0x100
+    assert frames["received"] == frames["classes"]["unknown_id"] == N_CYCLES  # 0x180 is no frame of the DBC
     assert data.metrics["timing"]["cycles"] == N_CYCLES - 1
 
 
@@ -258,7 +260,8 @@ def test_thinning_keeps_the_peak():
 
 
 def test_setup_line_names_the_loop_options_and_the_given_compensator_parameters(tmp_path):
-    from controller.reports.report import _setup_line, load_run
+    from controller.reports.html_parts import setup_line as _setup_line
+    from controller.reports.report import load_run
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
