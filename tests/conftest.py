@@ -90,25 +90,28 @@ def wait_ready(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
     raise AssertionError("no 'ready' line in time")
 
 
-# Aborts that only a stalled process or relay causes (the machine), never a tracking error: that is how a
-# loop that lost control ends, which a retry would hide.
-MACHINE_ABORTS = ("feedback_timeout", "overrun_streak")
-
-
 class EndedBeforeRunning(AssertionError):
-    """The controller exited before it recorded RUNNING; ``reason`` is its abort reason if its run
-    folder says one (``metrics.json``), else None."""
+    """The controller exited before it recorded RUNNING; ``metrics`` is its run folder's metrics.json
+    (None if it wrote none), ``reason`` the abort reason in it."""
 
-    def __init__(self, message: str, reason: str | None):
+    def __init__(self, message: str, metrics: dict | None):
         super().__init__(message)
-        self.reason = reason
+        self.metrics = metrics
+        self.reason = (metrics or {}).get("abort_reason")
+
+    @property
+    def machine_caused(self) -> bool:
+        """The production classifier's verdict (a stall detector, the rig's watchdog): run it again."""
+        from controller.runtime.safety import machine_caused_abort
+
+        return machine_caused_abort(self.metrics or {})
 
 
-def run_abort_reason(out_dir: Path) -> str | None:
-    """The abort reason in the metrics.json of the run folder under ``out_dir`` (None if none)."""
+def run_metrics(out_dir: Path) -> dict | None:
+    """The metrics.json of the run folder under ``out_dir`` (None if there is none or it is cut)."""
     for path in Path(out_dir).glob("*/metrics.json"):
         try:
-            return json.loads(path.read_text()).get("abort_reason")
+            return json.loads(path.read_text())
         except (OSError, ValueError):
             return None
     return None
@@ -125,7 +128,7 @@ def wait_running(proc: subprocess.Popen, out_dir: Path, *, then_s: float = 0.0, 
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise EndedBeforeRunning(f"controller exited ({proc.returncode}) before RUNNING: "
-                                     f"{proc.stderr.read()[-2000:]}", run_abort_reason(out_dir))
+                                     f"{proc.stderr.read()[-2000:]}", run_metrics(out_dir))
         for events in Path(out_dir).glob("*/events.jsonl"):
             if any(e.get("kind") == "state" and e.get("state") == "RUNNING" for e in read_events(events.parent)):
                 time.sleep(then_s)

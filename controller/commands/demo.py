@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from controller.commands.rigproc import start_rig, stop_rig
+from controller.reports.numbers import fmt_number
 from controller.runtime.safety import machine_caused_abort
 from rths_common.errors import RthsError
 
@@ -283,14 +284,6 @@ def _check_machine(configs, *, inproc: bool, probe: bool, duration_s: float, rea
     return check.as_dict()
 
 
-def _fmt(v: Any, spec: str = ".2f") -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        return format(v, spec)
-    return str(v)
-
-
 def format_summary(result: DemoResult) -> str:
     """The headline numbers of the cases as a small text table."""
     names = [c["label"] for c in result.cases]
@@ -300,10 +293,10 @@ def format_summary(result: DemoResult) -> str:
     units = {"J1_ms": "ms"}
     for k in HEADLINE_KEYS:
         label = f"{k.split('_')[0]} ({units.get(k, '%')})"
-        lines.append(f"{label:14s}" + "".join(f"{_fmt(c['J'].get(k)):>{w}s}" for c in result.cases))
-    lines.append(f"{'J2 floor (%)':14s}" + "".join(f"{_fmt(c['J2_noise_floor_pct']):>{w}s}"
+        lines.append(f"{label:14s}" + "".join(f"{fmt_number(c['J'].get(k)):>{w}s}" for c in result.cases))
+    lines.append(f"{'J2 floor (%)':14s}" + "".join(f"{fmt_number(c['J2_noise_floor_pct']):>{w}s}"
                                                  for c in result.cases))
-    lines.append(f"{'loop area':14s}" + "".join(f"{_fmt(c['loop_area'], '.4f'):>{w}s}" for c in result.cases))
+    lines.append(f"{'loop area':14s}" + "".join(f"{fmt_number(c['loop_area'], '.4f'):>{w}s}" for c in result.cases))
     for note in result.problems:
         lines.append(f"note: {note}")
     for c in result.cases:

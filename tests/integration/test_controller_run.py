@@ -15,11 +15,10 @@ from controller.config.testdef import SafetySection
 from controller.runtime.safety import STATE_CODE
 from controller.runtime.telemetry import read_events, read_telemetry
 from tests.conftest import (
-    MACHINE_ABORTS,
     REPO,
     EndedBeforeRunning,
     program,
-    run_abort_reason,
+    run_metrics,
     start,
     wait_ready,
     wait_running,
@@ -87,10 +86,10 @@ def test_pid_shows_rig_lag_and_mcs_lowers_error(hub_port, tmp_path):
 
 
 def _running(tmp_path: Path, ctl_args: tuple[str, ...], then_s: float, rig_args: tuple[str, ...] = (),
-             machine: tuple[str, ...] = MACHINE_ABORTS, attempts: int = 2):
+             attempts: int = 2):
     """Rig, then a controller on SINE, until it has been RUNNING for ``then_s``: (rig, ctl, out_dir).
-    A controller that the machine stopped before that (a stall detector: ``machine``) is started
-    again, once, in a folder of its own; any other early end fails the test. ``{out}`` in
+    A controller that the machine stopped before that (``machine_caused_abort``: a stall detector or
+    the rig's watchdog) is started again in a folder of its own; any other early end fails the test. ``{out}`` in
     ``rig_args`` is the attempt's folder."""
     for attempt in range(attempts):
         out = tmp_path / f"attempt{attempt}"
@@ -101,11 +100,11 @@ def _running(tmp_path: Path, ctl_args: tuple[str, ...], then_s: float, rig_args:
             wait_running(ctl, out, then_s=then_s)
             if ctl.poll() is not None:
                 raise EndedBeforeRunning(f"controller ended ({ctl.returncode}) within {then_s} s of RUNNING",
-                                         run_abort_reason(out))
+                                         run_metrics(out))
             return rig, ctl, out
         except EndedBeforeRunning as err:
             _stop(rig)
-            if attempt + 1 == attempts or err.reason not in machine:
+            if attempt + 1 == attempts or not err.machine_caused:
                 raise
             print(f"attempt {attempt}: stopped by the machine before the test's action ({err.reason}), again")
     raise AssertionError("unreachable")
@@ -153,8 +152,7 @@ def test_controller_stalled_trips_rig_watchdog_and_aborts_after_sigcont(hub_port
     # Before the SIGSTOP a rig fault can only be that 20 ms watchdog tripping on a machine stall: then
     # the run starts again.
     rig, ctl, out_dir = _running(tmp_path, RELAXED, then_s=1.5,
-                                 rig_args=("--report", "{out}/rig.json", "--watchdog", "0.02"),
-                                 machine=MACHINE_ABORTS + ("rig_fault",))
+                                 rig_args=("--report", "{out}/rig.json", "--watchdog", "0.02"))
     try:
         ctl.send_signal(signal.SIGSTOP)
         time.sleep(0.3)  # >> the rig's 20 ms watchdog

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from controller.runtime.telemetry import read_events, read_frames, read_telemetry
-from tests.conftest import MACHINE_ABORTS, REPO, program
+from tests.conftest import REPO, program
 
 FILES = Path(__file__).resolve().parent / "files"
 HYBRID = FILES / "hybrid_short.toml"
@@ -36,8 +36,6 @@ TRACKING = REPO / "tests" / "files" / "sine_1hz_10mm.toml"
 RELAXED = ("--set", "safety.feedback_timeout_cycles=50", "--set", "safety.feedback_timeout_s=0.5",
            "--set", "safety.max_tracking_error_m=0.05")
 RIG_RELAXED = ("--watchdog", "0.2")
-# Aborts that only the machine causes (a stalled process or hub), not the fault under test.
-ENVIRONMENT_REASONS = MACHINE_ABORTS
 # The rig at SCHED_FIFO on the first CPU (the controller takes the last): other engineers' jobs on this
 # 2-core machine (load 4) otherwise delay its replies in ~30 % of the cycles, which destabilized the
 # MCS + PID hybrid loop before any fault was injected (docs/reliability.md, finding 5).
@@ -139,14 +137,13 @@ def rig_report(path: Path) -> dict | None:
 
 def environmental_abort(run: "Run", before_s: float | None = None) -> bool:
     """Whether ``run`` was stopped by the machine (a stall) rather than by what the test injected:
-    a stall detector fired, or the rig's watchdog, before rig time ``before_s`` (when the injected
-    fault starts; None: at any time). A tracking error is never the machine's: it is how a loop that
-    lost control ends, which a retry would hide."""
+    the production classifier (``machine_caused_abort``: a stall detector, the rig's watchdog) says
+    so, before rig time ``before_s`` (when the injected fault starts; None: at any time). A tracking
+    error is never the machine's: it is how a loop that lost control ends, which a retry would hide."""
+    from controller.runtime.safety import machine_caused_abort
+
     m = run.metrics or {}
-    if m.get("final_state") != "ABORT":
-        return False
-    env = m.get("abort_reason") in ENVIRONMENT_REASONS or m.get("rig_first_fault") == "WATCHDOG"
-    if not env:
+    if m.get("final_state") != "ABORT" or not machine_caused_abort(m):
         return False
     if before_s is None:
         return True
