@@ -126,7 +126,7 @@ def substructure_figures(runs: Sequence[RunData], labels: Sequence[str], plots_d
 
     Figures are handed to ``make(name, caption, draw)``, which collects them.
     """
-    from controller.reports import plots
+    from controller.reports import plots_hybrid as plots
 
     have = [(r.substructure, lab) for r, lab in zip(runs, labels) if r.substructure is not None]
     if not have:

@@ -247,13 +247,13 @@ def test_comparison_needs_one_label_per_run(runs, tmp_path):
 
 def test_thinning_keeps_the_peak():
     # a 1-sample spike in a 10^6-sample record must survive the min/max thinning of long runs
-    from controller.reports.plots import MAX_POINTS, _thin
+    from controller.reports.plot_kit import MAX_POINTS, thin
 
     t = np.arange(1_000_000) * DT_S
     y = np.zeros_like(t)
     y[654_321] = 5.0
     y[123_457] = -3.0
-    tt, yy = _thin(t, y)
+    tt, yy = thin(t, y)
     assert yy.size <= MAX_POINTS
     assert yy.max() == 5.0 and yy.min() == -3.0
     assert np.all(np.diff(tt) >= 0)  # still a time series
