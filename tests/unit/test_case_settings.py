@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 
 from controller.commands.demo import DEMO_CASES, scenario_path
-from controller.compensation.osi import OsiParams
+from controller.compensation.osi_params import OsiParams
 from controller.config.testdef import load_test
 from controller.reports.case_settings import ABSENT, differing_settings
 from rths_common.tomlconfig import load_toml

@@ -253,10 +253,10 @@ def test_config_errors_name_the_parameter():
 def test_velocity_filter_is_a_2nd_order_butterworth_and_checked():
     from scipy import signal
 
-    from controller.compensation.osi import _butter2_lowpass_sos
+    from controller.compensation.osi_params import butter2_lowpass_sos
 
     for f in (10.0, 20.0, 40.0):
-        np.testing.assert_allclose(_butter2_lowpass_sos(f, DT_S), signal.butter(2, f, fs=1 / DT_S, output="sos"),
+        np.testing.assert_allclose(butter2_lowpass_sos(f, DT_S), signal.butter(2, f, fs=1 / DT_S, output="sos"),
                                    rtol=1e-12, atol=1e-15)
     with pytest.raises(ConfigError, match="velocity_filter_hz"):
         create("osi", DT_S, {"velocity_filter_hz": 600.0})  # above Nyquist (500 Hz)
@@ -266,7 +266,7 @@ def test_velocity_filter_is_a_2nd_order_butterworth_and_checked():
 def test_velocity_notch_is_scipys_iirnotch_and_checked():
     from scipy import signal
 
-    from controller.compensation.osi import velocity_notch_sos
+    from controller.compensation.osi_params import velocity_notch_sos
 
     b, a = signal.iirnotch(96.0, 1.0, fs=1 / DT_S)
     sos = velocity_notch_sos(96.0, 1.0, DT_S)
