@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import math
 
+from rig_sim.benchmark_plant import benchmark_frequency_response
 from rig_sim.components.cylinder import Cylinder
 from rig_sim.config import RigConfig
-from rig_sim.plant import benchmark_frequency_response
 
 
 def _neg90_frequency_hz(tau_s: float, f_n_hz: float, zeta: float) -> float:
@@ -100,7 +100,7 @@ def derived_figures(config: RigConfig, kp_v_per_v: float = 8.0, rate_hz: float =
 def _benchmark_figures(config: RigConfig) -> dict[str, float]:
     import numpy as np
 
-    from rig_sim.plant import BenchmarkPlant, benchmark_state_space
+    from rig_sim.benchmark_plant import BenchmarkPlant, benchmark_state_space
 
     plant = BenchmarkPlant(config, config.sim.seed)
     p = plant.params

@@ -17,7 +17,7 @@ from tests.conftest import REPO
 PURE_CORES = [
     "controller/control", "controller/compensation", "controller/substructure", "rig_sim/components",
     "controller/reports/metrics.py", "controller/reports/numbers.py", "controller/runtime/safety.py",
-    "rig_sim/plant.py", "rths_common/delay.py",
+    "rig_sim/plant.py", "rig_sim/benchmark_plant.py", "rig_sim/plant_sample.py", "rths_common/delay.py",
 ]
 # modules inside core folders that are allowed I/O (file readers, plots)
 IO_ALLOWED = {"controller/substructure/ground_motions.py", "controller/substructure/plots.py"}
