@@ -26,8 +26,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from controller.config.targets import from_kind_table
 from rths_common.errors import ConfigError
-from rths_common.tomlconfig import from_mapping, param
+from rths_common.tomlconfig import param
 
 __all__ = ["SdofRecordTarget", "SCENARIO_TARGET_KINDS", "scenario_target_from_mapping", "sdof_response_m",
            "sdof_record_samples", "write_two_column"]
@@ -56,12 +57,7 @@ SCENARIO_TARGET_KINDS: dict[str, type] = {"sdof_record": SdofRecordTarget}
 def scenario_target_from_mapping(data: Mapping[str, Any], *, source: str = "<config>",
                                  prefix: str = "compare.target") -> SdofRecordTarget:
     """Strictly build a scenario target from its table (``kind`` selects the class)."""
-    data = dict(data)
-    kind = data.pop("kind", None)
-    if kind not in SCENARIO_TARGET_KINDS:
-        allowed = ", ".join(repr(k) for k in SCENARIO_TARGET_KINDS)
-        raise ConfigError(f"expected kind one of {allowed}, got {kind!r}", source=source, key=f"{prefix}.kind")
-    return from_mapping(SCENARIO_TARGET_KINDS[kind], data, source=source, prefix=prefix)
+    return from_kind_table(SCENARIO_TARGET_KINDS, data, source=source, prefix=prefix)
 
 
 def sdof_response_m(ground_acc_m_per_s2: np.ndarray, dt_s: float, frequency_hz: float,

@@ -136,14 +136,19 @@ TARGET_KINDS: dict[str, type] = {
 }
 
 
-def target_from_mapping(data: Mapping[str, Any], *, source: str = "<config>", prefix: str = "target") -> Any:
-    """Build a target configuration from a ``[target]`` table with a ``kind`` key."""
+def from_kind_table(kinds: Mapping[str, type], data: Mapping[str, Any], *, source: str, prefix: str) -> Any:
+    """Strictly build the configuration class that the table's ``kind`` names (an error names the kinds)."""
     data = dict(data)
     kind = data.pop("kind", None)
-    if kind not in TARGET_KINDS:
-        allowed = ", ".join(repr(k) for k in TARGET_KINDS)
+    if not isinstance(kind, str) or kind not in kinds:  # (a table as kind is refused here, not hashed)
+        allowed = ", ".join(repr(k) for k in kinds)
         raise ConfigError(f"expected kind one of {allowed}, got {kind!r}", source=source, key=f"{prefix}.kind")
-    return from_mapping(TARGET_KINDS[kind], data, source=source, prefix=prefix)
+    return from_mapping(kinds[kind], data, source=source, prefix=prefix)
+
+
+def target_from_mapping(data: Mapping[str, Any], *, source: str = "<config>", prefix: str = "target") -> Any:
+    """Build a target configuration from a ``[target]`` table with a ``kind`` key."""
+    return from_kind_table(TARGET_KINDS, data, source=source, prefix=prefix)
 
 
 # --------------------------------------------------------------------------------------------------

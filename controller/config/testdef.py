@@ -178,10 +178,6 @@ def check_parts(cfg: TestConfig, source: str) -> None:
 
     dt = 1.0 / cfg.test.rate_hz
     if cfg.test.kind == "tracking":
-        kind = cfg.target.get("kind")
-        if not isinstance(kind, str):  # (targets.target_from_mapping looks it up in a dict: a table raised)
-            raise ConfigError(f"expected kind one of {', '.join(map(repr, targets.TARGET_KINDS))}, got {kind!r}",
-                              source=source, key="target.kind")
         target = targets.target_from_mapping(cfg.target, source=source, prefix="target")
         duration_s = getattr(target, "duration_s", None)
         if duration_s is not None and duration_s > MAX_TARGET_DURATION_S:

@@ -130,6 +130,14 @@ def test_unknown_kind_names_the_allowed_kinds():
     assert info.value.key == "target.kind"
 
 
+@pytest.mark.parametrize("kind", [{"name": "sine"}, ["sine"], None])
+def test_a_kind_that_is_no_name_is_a_config_error(kind):
+    # (a table cannot be looked up among the kinds: it must not surface as a TypeError)
+    with pytest.raises(ConfigError, match="expected kind one of") as info:
+        target_from_mapping({"kind": kind}, source="t.toml")
+    assert info.value.key == "target.kind"
+
+
 # ----------------------------------------------------------------------------- records
 
 RECORD = """# time_s, disp_m
