@@ -45,7 +45,10 @@ class InverseCompensation(Compensator):
         self._du = 0.0
 
     def step(self, target_m: float, measured_m: float) -> float:
-        u_c = self._guard.target(target_m)
+        return self._command(self._guard.target(target_m))
+
+    def _command(self, u_c: float) -> float:
+        """x_c(i) = α x_t(i) − (α−1) x_t(i−1) with the current α (the target if that is not finite)."""
         a = self._alpha
         out = finite_or(a * u_c - (a - 1.0) * self._prev_target_m, u_c)
         self._prev_target_m = u_c
@@ -125,11 +128,7 @@ class AdaptiveInverseCompensation(InverseCompensation):
         if not math.isfinite(alpha):
             alpha = self._alpha0
         self._alpha = min(max(alpha, 1.0), self._alpha_max)
-        a = self._alpha
-        out = finite_or(a * u_c - (a - 1.0) * self._prev_target_m, u_c)
-        self._prev_target_m = u_c
-        self._du = out - u_c
-        return out
+        return self._command(u_c)
 
     def diagnostics(self) -> dict[str, float]:
         return {"delta_u_m": self._du, "healthy": 1.0, "alpha": self._alpha,

@@ -152,20 +152,22 @@ class SensorChain:
 def displacement_chain(params: TransducerParams, dt_s: float, seed: object) -> SensorChain:
     """The displacement measurement chain of ``[transducer]``."""
     validated(params, TransducerParams, "transducer")
-    return SensorChain(sensitivity=params.gain_v_per_m, amplifier_gain=params.amplifier_gain,
-                       amplifier_offset_v=params.amplifier_offset_v,
-                       filter_cutoff_hz=params.filter_cutoff_hz, filter_order=params.filter_order,
-                       adc_bits=params.adc_bits, adc_range_v=params.adc_range_v,
-                       noise_rms=params.noise_rms_m, dt_s=dt_s, seed=seed)
+    return _chain(params, params.gain_v_per_m, params.noise_rms_m, dt_s, seed)
 
 
 def load_cell_chain(params: LoadCellParams, dt_s: float, seed: object) -> SensorChain:
     """The force measurement chain of ``[load_cell]``."""
     validated(params, LoadCellParams, "load_cell")
-    return SensorChain(sensitivity=params.gain_v_per_n, amplifier_gain=params.amplifier_gain,
+    return _chain(params, params.gain_v_per_n, params.noise_rms_n, dt_s, seed)
+
+
+def _chain(params: TransducerParams | LoadCellParams, sensitivity: float, noise_rms: float, dt_s: float,
+           seed: object) -> SensorChain:
+    """Sensor, amplifier, filter and ADC of either chain (their settings have the same names)."""
+    return SensorChain(sensitivity=sensitivity, amplifier_gain=params.amplifier_gain,
                        amplifier_offset_v=params.amplifier_offset_v,
                        filter_cutoff_hz=params.filter_cutoff_hz, filter_order=params.filter_order,
                        adc_bits=params.adc_bits, adc_range_v=params.adc_range_v,
-                       noise_rms=params.noise_rms_n, dt_s=dt_s, seed=seed)
+                       noise_rms=noise_rms, dt_s=dt_s, seed=seed)
 
 
