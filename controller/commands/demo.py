@@ -34,7 +34,8 @@ from rths_common.errors import RthsError
 
 __all__ = ["DEMO_CASES", "DemoCase", "run_demo", "scenario_path", "scenario_names", "format_summary"]
 
-# A shared VM stalls both processes for 10–80 ms now and then (DESIGN §5: design for it). The demo
+# A shared VM stalls both processes now and then (DESIGN §5: design for it; docs/benchmarks.md has the
+# stalls measured here). The demo
 # rides through such stalls instead of aborting on them: feedback may be missing for up to 100 cycles
 # (default 4) and the simulated rig's watchdog waits 200 ms (default 20 ms). Real tests keep the
 # defaults of their test file and rig file.

@@ -270,12 +270,12 @@ def _cgroup_rt_runtime(root: Path) -> int | None:
 # ------------------------------------------------------------------------------------ calibration
 
 PYTHON_LOOP_STEPS = 10_000_000
-REFERENCE_PYTHON_LOOP_S = 1.54  # the machine issue 11's figures came from
+REFERENCE_PYTHON_LOOP_S = 1.54  # machine A of docs/benchmarks.md, where the first real-time figures were taken
 NUMPY_REPS, NUMPY_MATRIX_N, NUMPY_VECTOR_N = 200, 64, 100_000
 
 
-# Run at module level (names are globals, as in a script or ``python -c``): that is how the issue-11
-# reference figure was taken; the same loop inside a function (fast locals) takes about half as long.
+# Run at module level (names are globals, as in a script or ``python -c``), as the reference figure is
+# defined; the same loop inside a function (fast locals) runs about twice as fast.
 PYTHON_LOOP_SOURCE = """
 t0 = perf_counter()
 total = 0

@@ -62,9 +62,9 @@ class MachineVerdict:
                 "reasons": list(self.reasons), "notes": list(self.notes)}
 
 
-# Thresholds (docs/machine.md derives them). MARGINAL: the loop's own requirements (issue 11 item 1,
-# DESIGN §9) as shares of the period: compute <= 150 us p50 / 400 us p99 and p99 period error <= 50 us
-# at 1 kHz; the loop's "missed cycles" (lateness > late_fraction) in at most 1 % of cycles.
+# Thresholds (docs/machine.md derives them). MARGINAL: the loop's own requirements (DESIGN §9) as
+# shares of the period: compute <= 150 us p50 / 400 us p99 and p99 period error <= 50 us at 1 kHz;
+# the loop's "missed cycles" (lateness > late_fraction) in at most 1 % of cycles.
 COMPUTE_P50_SHARE = 0.15
 COMPUTE_P99_SHARE = 0.40
 LATENESS_P99_SHARE = 0.05

@@ -36,9 +36,9 @@ if TYPE_CHECKING:
 log = logging.getLogger("controller.runtime.loop")  # the loop's log: quiet_runs and users filter it
 
 # Lockstep wait for the reply to a null command (idle, arming, release after the end or an abort).
-# Short: a rig that is not there yet, or is gone, must not hold up the next heartbeat (the test's own
-# wait, feedback_timeout_s * 200, made a controller started before its rig wait 20 s, and an abort
-# after the rig died wait 40 x 20 s in _release). A missed reply here only skips to the next command.
+# Short: a rig that is not there yet, or is gone, must not hold up the next heartbeat. The test's own
+# wait (feedback_timeout_s * 200, 20 s at the defaults) would hold a controller started before its rig,
+# and every null command of _release after the rig died. A missed reply here only skips to the next one.
 NULL_ECHO_TIMEOUT_S = 0.1
 
 
