@@ -224,4 +224,12 @@ def test_report_rebuilds_a_killed_run(hub_port, tmp_path):
     out = subprocess.run(program("rths") + ["report", str(run_dir)], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
-    assert (run_dir / "report.html").exists()
+    html = (run_dir / "report.html").read_text()
+    assert "run did not finish" in html
+    # the runner's metrics, rebuilt from the folder: its last state (events are written as they happen)
+    # and the classes of the frames that reached frames.bin (written in chunks: a kill loses the last)
+    from controller.reports.report import load_run
+
+    metrics = load_run(run_dir).metrics
+    assert metrics["final_state"] == "RUNNING" and metrics["faults"] == []
+    assert metrics["frames"]["classes"]["valid"] > 0
