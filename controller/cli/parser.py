@@ -141,11 +141,10 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
         description="The vRTHS benchmark (Silva et al. 2020): case-1 frame, El Centro at 40 %, the "
                     "benchmark plant (in-process rigsim, lockstep), nominal plus N seeded perturbed "
                     "plants, each compensator with its defaults. Prints a markdown J1..J9 table.",
-        epilog="The plant's lag is about 26 ms. OSI's registered defaults (k_lag 2, identification delay "
-               "from lag_s 15 ms) reach J2 2.71 % against the 2.55 % noise floor; seed Eq. 3 for this "
-               "plant is --set osi.lag_s=0.0263 (2.73 %), the paper's own setting --set osi.k_lag=27 "
-               "--set osi.id_delay=27 (docs/osi.md). Anchors given the plant: --set ats.delay_s=0.025 "
-               "etc. (docs/benchmarks.md).",
+        epilog="The plant's lag is about 26 ms. OSI runs with its registered defaults (k_lag 2, identification "
+               "delay from lag_s 15 ms); seed Eq. 3 for this plant is --set osi.lag_s=0.0263, the paper's own "
+               "setting --set osi.k_lag=27 --set osi.id_delay=27 (docs/osi.md). Anchors given the plant: "
+               "--set ats.delay_s=0.025 etc. The J2 of each: docs/osi.md, \"Registered defaults\", and docs/benchmarks.md.",
         parents=[par["common"], par["json"]])
     p.add_argument("--perturbed", type=int, default=0, metavar="N",
                    help="also N perturbed plants, seeds 1..N (default 0)")
