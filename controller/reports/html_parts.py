@@ -14,7 +14,7 @@ from pathlib import Path
 from string import Template
 from typing import Any, Sequence
 
-from controller.reports.numbers import fmt_value
+from controller.reports.numbers import fmt_number, fmt_value
 from controller.reports.report_figures import j2_floor_pct
 from controller.reports.run_folder import RunData
 from controller.runtime import telemetry as _tel
@@ -197,7 +197,7 @@ def machine_rows(info: dict) -> list[list[Any]]:
         lat, cu = probe.get("lateness_us") or {}, probe.get("compute_us") or {}
 
         def us(d: dict, *keys: str) -> str:
-            return "/".join(f"{d[k]:.0f}" if isinstance(d.get(k), (int, float)) else "?" for k in keys)
+            return "/".join(fmt_number(d.get(k), ".0f") for k in keys)
 
         rows.append(["probe", f"{probe.get('cycles')} cycles at {fmt_value(probe.get('rate_hz'))} Hz, nothing moving: "
                               f"lateness p50/p99/max {us(lat, 'p50', 'p99', 'max')} µs, compute p50/p99 "
