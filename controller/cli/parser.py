@@ -144,7 +144,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
         epilog="The plant's lag is about 26 ms. OSI runs with its registered defaults (k_lag 2, identification "
                "delay from lag_s 15 ms); seed Eq. 3 for this plant is --set osi.lag_s=0.0263, the paper's own "
                "setting --set osi.k_lag=27 --set osi.id_delay=27 (docs/osi.md). Anchors given the plant: "
-               "--set ats.delay_s=0.025 etc. The J2 of each: docs/osi.md, \"Registered defaults\", and docs/benchmarks.md.",
+               "--set ats.delay_s=0.025 etc. The J2 of each: docs/osi.md, \"Registered defaults\", and "
+               "docs/benchmarks.md.",
         parents=[par["common"], par["json"]])
     p.add_argument("--perturbed", type=int, default=0, metavar="N",
                    help="also N perturbed plants, seeds 1..N (default 0)")
