@@ -12,6 +12,7 @@ Examples::
     rths benchmark                               # the vRTHS benchmark problem, J1..J9 per compensator
     rths motion elcentro --plot elcentro.png     # a ground-motion record: PGA, duration, step
     rths report RUN_DIR                          # rebuild a run folder's report (also after a crash)
+    rths monitor                                 # live page of the tests started while it runs (STOP)
 
 Without --interface the programs use python-can's configuration, else vcan0, else the host bus (hostbus).
 Each command has --help.

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from controller.cli import bench, run, suites
+from controller.cli import bench, monitor, run, suites
 from controller.cli.common import PROG
 from rths_common import cliutil
 
@@ -120,6 +120,18 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
                        parents=[par["common"]])
     p.add_argument("run_dir", metavar="RUN_DIR")
     p.set_defaults(func=run.cmd_report)
+
+    p = sub.add_parser(
+        "monitor", parents=[par["common"]],
+        help="live page of a running test on 127.0.0.1 (STOP = Ctrl-C's ramp-out); with RUN_DIR a finished run",
+        description="Serves one page on 127.0.0.1: target vs measured, error with running J1/J2, valve and "
+                    "force, OSI health, frame counters, loop timing, floors and phase plane. Tests started "
+                    "while it runs (rths run, rths demo) publish to it without waiting (RTHS_MONITOR=0 turns "
+                    "that off). Prints a URL with an access token; every request needs it.")
+    p.add_argument("run_dir", metavar="RUN_DIR", nargs="?", help="a run folder: replay it with a time slider")
+    p.add_argument("--port", type=int, default=8765, help="HTTP port on 127.0.0.1 (0: any free one)")
+    p.add_argument("--file", help="discovery file (default $RTHS_MONITOR_FILE or ~/.rths/monitor.json)")
+    p.set_defaults(func=monitor.cmd_monitor)
 
     p = sub.add_parser(
         "demo", help="the seed's virtual substructure test, without and with OSI, and one comparison report",

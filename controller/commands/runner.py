@@ -117,8 +117,16 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
                        f"(details in {path / 'run.json'})")
     link = Link("RTHS", db)
     setup = None
+    monitor = None
     try:
-        loop = ControlLoop(bus, link, cfg, source, run, progress=progress, stop=stop, reset_rig=reset_rig)
+        monitor = _monitor_publisher(cfg, run, stop)
+        stop = monitor.stop_event if monitor is not None else stop
+        loop = ControlLoop(bus, link, cfg, source, run, progress=progress, stop=stop, reset_rig=reset_rig,
+                           monitor=monitor)
+        if monitor is not None:
+            from controller.monitor.publisher import loop_snapshot
+
+            monitor.attach(lambda: loop_snapshot(loop))
         if cfg.test.clock == "realtime" and realtime_privileges:
             setup = enter_realtime(role="controller", cpu=cpu)
             meta["realtime"] = setup.as_dict()
@@ -128,7 +136,14 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
                 "controller", "lockstep clock" if cfg.test.clock != "realtime" else "--no-rt").as_dict()
         run.write_json("run.json", meta)
         result = loop.execute()
+        if monitor is not None:
+            monitor.publish()  # the final state, for a page that is open
+            meta["monitor"] = {"publishes": monitor.sent, "dropped": monitor.dropped,
+                               "stop_requests": monitor.stop_requests}
+            run.write_json("run.json", meta)
     finally:
+        if monitor is not None:
+            monitor.close()
         if setup is not None:
             leave_realtime()
         bus.shutdown()
@@ -162,3 +177,21 @@ def _diagnostic_keys(cfg: TestConfig) -> tuple[tuple[str, ...], tuple[str, ...]]
 def load_metrics(run_dir: Path) -> dict[str, Any] | None:
     p = Path(run_dir) / "metrics.json"
     return json.loads(p.read_text()) if p.exists() else None
+
+
+def _monitor_publisher(cfg: TestConfig, run: RunFolder, stop):
+    """A publisher to a running ``rths monitor`` (None without one, or with ``RTHS_MONITOR=0``).
+
+    Its STOP sets ``stop`` (a new event when the caller passed none), the event Ctrl-C sets."""
+    import os
+    import threading
+
+    if os.environ.get("RTHS_MONITOR", "1") == "0":
+        return None
+    from controller.monitor.publisher import connect
+
+    columns = run.telemetry.dtype.names
+    monitor = connect(columns, cfg.test.rate_hz, stop if stop is not None else threading.Event())
+    if monitor is not None:
+        run.event("monitor", udp_port=monitor._addr[1], publish_every_cycles=monitor.publish_every)
+    return monitor

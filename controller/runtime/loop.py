@@ -108,7 +108,7 @@ class ControlLoop(IdlePhases):
 
     def __init__(self, bus: can.BusABC, link: codec.Link, cfg: TestConfig, source: TargetSource,
                  run: RunFolder, *, progress: Callable[[dict], None] | None = None, stop=None,
-                 reset_rig: bool = False):
+                 reset_rig: bool = False, monitor=None):
         self.bus = bus
         self.link = link
         self.cfg = cfg
@@ -116,6 +116,7 @@ class ControlLoop(IdlePhases):
         self.run = run
         self.progress = progress
         self.stop = stop
+        self.monitor = monitor  # controller.monitor.publisher.MonitorPublisher: gets each record, never waits
         self.reset_rig = reset_rig
         self.dt_s = 1.0 / cfg.test.rate_hz
         self.lockstep = cfg.test.clock == "lockstep"
@@ -423,10 +424,13 @@ class ControlLoop(IdlePhases):
         comp = self._comp_values(self.comp.diagnostics())
         compute_us = (time.perf_counter_ns() - t_work) * 1e-3
         cycle = self.cycle
-        self.run.telemetry.append((
+        rec = (
             cycle, cycle * self.dt_s, sf.STATE_CODE[state], target, command, x_m, f_n, valve,
             age_s if age_s < 1e300 else -1.0, fb_new, period_ns * 1e-3, lateness_ns * 1e-3, self.rig_state,
-            compute_us, *law, *comp))
+            compute_us, *law, *comp)
+        self.run.telemetry.append(rec)
+        if self.monitor is not None:
+            self.monitor.cycle(rec)
         self.cycle = cycle + 1
 
     # ----------------------------------------------------------------- endings

@@ -1,0 +1,109 @@
+// rths monitor page: polls /api/state (~25 Hz live), draws with uPlot (vendored, see LICENSE.uPlot).
+"use strict";
+(function () {
+  const token = window.RTHS_TOKEN;
+  const hdr = { "X-RTHS-Token": token };
+  const $ = (id) => document.getElementById(id);
+  const W = () => Math.max(380, Math.floor(($("p_track").parentElement.clientWidth || 440) - 14));
+  const plots = {};
+  function plot(id, labels, opts) {
+    const series = [{}].concat(labels.map((l, i) => Object.assign({ label: l, stroke: ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e"][i % 5], width: 1.2 }, (opts && opts.series && opts.series[i]) || {})));
+    const o = Object.assign({ width: W(), height: 170, series: series, legend: { live: false },
+      scales: { x: { time: false } }, axes: [{}, { size: 60 }] }, opts ? opts.extra : {});
+    plots[id] = new uPlot(o, [[]].concat(labels.map(() => [])), $(id));
+  }
+  plot("p_track", ["target", "measured"]);
+  plot("p_err", ["error"]);
+  plot("p_valve", ["valve V", "force N"], { series: [{}, { scale: "N" }],
+    extra: { axes: [{}, { size: 50 }, { scale: "N", side: 1, size: 70, grid: { show: false } }] } });
+  plot("p_osi", ["θ norm", "cov trace", "delay ms", "healthy"], { extra: { scales: { x: { time: false }, y: { distr: 3 } } } });
+  plot("p_time", ["compute", "lateness"]);
+  plot("p_floors", ["floor 1", "floor 2", "floor 3", "floor 4", "floor 5"]);
+  // the phase plane (seed Fig. 6: measured against target) is a scatter: uPlot's mode 2, x per series
+  plots.p_phase = new uPlot({ mode: 2, width: W(), height: 170, legend: { live: false },
+    scales: { x: { time: false, auto: true }, y: { auto: true } }, axes: [{}, { size: 60 }],
+    series: [{}, { label: "measured vs target", stroke: "#d62728", fill: "#d62728",
+      points: { show: true, size: 2 }, paths: () => null }] }, [null, [[], []]], $("p_phase"));
+
+  function fmt(v, d) { return (v === null || v === undefined || Number.isNaN(v)) ? "–" : (typeof v === "number" ? v.toFixed(d === undefined ? 3 : d) : String(v)); }
+  function rows(el, obj) { el.innerHTML = Object.entries(obj).map(([k, v]) => `<tr><td>${k}</td><td class="v">${v}</td></tr>`).join(""); }
+  const RIG = { 0: "OFF", 1: "ARMED", 2: "RUNNING", 3: "FAULT" };
+
+  let mode = null, lastSeq = -1, updates = 0, t0 = performance.now(), busy = false, sliderT = null;
+  let buf = {}, runId = null;
+  // live: the server sends the samples after the last one the page has; the page keeps 10 s of them
+  function merge(d) {
+    if (mode !== "live" || d.run_id !== runId) { buf = {}; runId = d.run_id; }
+    for (const [k, v] of Object.entries(d.series)) buf[k] = (buf[k] || []).concat(v);
+    const t = buf.t_s || [];
+    if (t.length) {
+      const cut = t[t.length - 1] - 10.0;
+      let i = 0; while (i < t.length && t[i] < cut) i++;
+      if (i) for (const k of Object.keys(buf)) buf[k] = buf[k].slice(i);
+    }
+  }
+  function draw(d) {
+    merge(d);
+    const s = buf, n = d.numbers, snap = d.snapshot || {};
+    const st = snap.state || "waiting for a controller"; $("state").textContent = st; $("state").className = st;
+    $("title").textContent = (snap.test || "") + (snap.clock ? " · " + snap.clock : "");
+    $("rig").textContent = RIG[snap.rig_state] || snap.rig_state; $("cycle").textContent = snap.cycle || 0;
+    $("seq").textContent = d.seq;
+    const t = s.t_s || [];
+    const safe = (a) => (a || t.map(() => null));
+    plots.p_track.setData([t, safe(s.target_m), safe(s.measured_m)]);
+    plots.p_err.setData([t, safe(s.error_m)]);
+    plots.p_valve.setData([t, safe(s.valve_v), safe(s.force_n)]);
+    plots.p_osi.setData([t, safe(s.osi_theta_norm), safe(s.osi_cov_trace), safe(s.osi_est_delay_s).map((v) => v === null ? null : 1e3 * v), safe(s.osi_healthy)]);
+    plots.p_time.setData([t, safe(s.compute_us), safe(s.lateness_us)]);
+    const hyb = d.floors && d.floors.t_s && d.floors.t_s.length;
+    $("hybrid1").style.display = hyb ? "" : "none";
+    if (hyb) {
+      const ft = d.floors.t_s, fm = d.floors.floors_m, nf = fm[0].length;
+      plots.p_floors.setData([ft].concat([0, 1, 2, 3, 4].map((j) => j < nf ? fm.map((r) => r[j]) : ft.map(() => null))));
+    }
+    plots.p_phase.setData([null, [safe(s.target_m), safe(s.measured_m)]]);
+    const late = (snap.indications || {}).late || 0;
+    rows($("numbers"), {
+      "J1 (window, ms)": fmt(n.J1_window_ms, 2), "J2 running (%)": fmt(n.J2_running_pct, 2),
+      "period error p99 (µs)": fmt(n.period_error_p99_us, 1), "compute p50 (µs)": fmt(n.compute_p50_us, 1),
+      "late cycles": late, "stalls": fmt(snap.stalls, 0), "missed cycles": fmt(snap.missed_cycles, 0),
+      "OSI healthy": s.osi_healthy && s.osi_healthy.length ? fmt(s.osi_healthy[s.osi_healthy.length - 1], 0) : "–",
+      "final state": snap.final_state || "–", "abort reason": snap.abort_reason || "–" });
+    const fr = Object.assign({}, snap.classes || {});
+    if (snap.lost_frames !== undefined) fr["lost frames"] = snap.lost_frames;
+    Object.entries(snap.indications || {}).forEach(([k, v]) => { fr["indication " + k] = v; });
+    if (snap.publisher) fr["monitor updates dropped"] = snap.publisher.dropped;
+    rows($("frames"), fr);
+  }
+  async function poll() {
+    if (busy) return; busy = true;
+    try {
+      const last = buf.t_s && buf.t_s.length ? buf.t_s[buf.t_s.length - 1] : null;
+      const url = "/api/state" + (mode === "run" ? (sliderT !== null ? "?t=" + sliderT : "")
+        : (last !== null ? "?after=" + last + "&run=" + runId : ""));
+      const r = await fetch(url, { headers: hdr, cache: "no-store" });
+      if (r.ok) {
+        const d = await r.json();
+        if (mode === null) {
+          mode = d.mode;
+          if (mode === "run") { $("stop").disabled = true; $("stop").title = "a finished run"; $("replay").className = "";
+            $("slider").max = d.duration_s; $("slider").value = d.duration_s; }
+        }
+        if (mode === "run") $("tnow").textContent = fmt(d.t_s, 2);
+        if (d.seq !== lastSeq || mode === "run") { lastSeq = d.seq; updates++; draw(d); }
+        $("rate").textContent = (1000 * updates / (performance.now() - t0)).toFixed(1);
+      }
+    } catch (e) { /* the monitor restarted or the page is closing: try again next tick */ }
+    busy = false;
+  }
+  $("slider").addEventListener("input", (e) => { sliderT = e.target.value; poll(); });
+  $("stop").addEventListener("click", async () => {
+    const r = await fetch("/api/stop", { method: "POST", headers: hdr });
+    const d = await r.json().catch(() => ({}));
+    $("stopmsg").textContent = d.stop ? "STOP sent: ramping out" : ("STOP refused: " + (d.why || r.status));
+    if (d.stop) $("stop").disabled = true;
+  });
+  setInterval(poll, 40);
+  poll();
+})();
