@@ -6,7 +6,7 @@ that starts a test reads that file: it publishes to that port with the token, an
 datagram only from that port with that token. Somebody else on the machine cannot read the file, so
 cannot forge data or a STOP, and the page needs the same token.
 
-Datagram from the controller (one per publish)::
+Datagram from the controller (one per publish, ~25 a second)::
 
     b"RTHSMON1" token(32 ascii) u32 n_cols u32 n_rows u32 json_len  json  float64[n_rows * n_cols]
 

@@ -1,4 +1,4 @@
-// rths monitor page: polls /api/state (~25 Hz live), draws with uPlot (vendored, see LICENSE.uPlot).
+// rths monitor page: polls /api/state every 30 ms, draws with uPlot (vendored, see LICENSE.uPlot).
 "use strict";
 (function () {
   const token = window.RTHS_TOKEN;
@@ -104,6 +104,6 @@
     $("stopmsg").textContent = d.stop ? "STOP sent: ramping out" : ("STOP refused: " + (d.why || r.status));
     if (d.stop) $("stop").disabled = true;
   });
-  setInterval(poll, 40);
+  setInterval(poll, 30);  // faster than the 25 Hz publishes: each one is seen
   poll();
 })();

@@ -1,0 +1,179 @@
+"""`rths monitor` in a real browser (headless Chromium over DevTools) during a lockstep run (issue 15):
+the numbers change, the page's STOP ends the run in its operator-stop state with a complete run folder,
+requests without the token are refused, and a finished run replays with a time slider."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from controller.runtime.telemetry import read_events, read_telemetry
+from tests.conftest import REPO, start
+from tests.kits.browser import Chromium, find_chromium
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+CHROMIUM = find_chromium()
+SINE = REPO / "tests" / "files" / "sine_1hz_10mm.toml"
+# long enough that the STOP arrives during RUNNING on a slow machine (lockstep runs at ~1-3 kHz here)
+LOCKSTEP = ("-i", "rigsim", "-c", "default", "--bus-option", "rate_hz=1000", "--clock", "lockstep",
+            "--no-report", "--json")
+
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (.ci/run installs it)")
+
+
+def _url_of(proc: subprocess.Popen) -> str:
+    """The URL line rths monitor prints at start (it prints it at once; pytest's timeout bounds a hang)."""
+    for line in proc.stdout:
+        if line.startswith("open http://"):
+            return line.split()[1]
+    raise AssertionError(f"rths monitor printed no URL: {proc.stderr.read()}")
+
+
+def _status(url: str, method: str = "GET", headers: dict | None = None) -> int:
+    req = urllib.request.Request(url, method=method, headers=headers or {}, data=b"" if method == "POST" else None)
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status
+    except urllib.error.HTTPError as err:
+        return err.code
+
+
+def _state(url: str) -> dict:
+    base, token = url.split("/?token=")
+    with urllib.request.urlopen(f"{base}/api/state?token={token}", timeout=10) as r:
+        return json.loads(r.read())
+
+
+def _end(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture
+def monitor(tmp_path):
+    env = {"RTHS_MONITOR_FILE": str(tmp_path / "monitor.json")}
+    proc = start("rths", "monitor", "--port", "0", env=env)
+    try:
+        yield _url_of(proc), env
+    finally:
+        _end(proc)
+
+
+@pytest.fixture
+def browser():
+    b = Chromium(CHROMIUM)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+@needs_chromium
+def test_token_is_required_for_every_request(monitor, browser):
+    url, _ = monitor
+    base, token = url.split("/?token=")
+    for path in ("/", "/static/monitor.js", "/static/uPlot.iife.min.js", "/api/state"):
+        assert _status(base + path) == 401, path
+        assert _status(f"{base}{path}?token={'0' * len(token)}") == 403, path
+        assert _status(f"{base}{path}?token={token}") == 200, path
+    assert _status(base + "/api/stop", "POST") == 401
+    assert _status(base + "/api/stop", "POST", {"X-RTHS-Token": "x" * len(token)}) == 403
+    # and in the browser: the page without its token shows the refusal, not the monitor
+    browser.navigate(base + "/")
+    assert "token required" in browser.evaluate("document.body.innerText")
+    assert browser.evaluate("document.getElementById('stop')") is None
+
+
+@needs_chromium
+def test_page_follows_a_lockstep_run_and_its_stop_ramps_out(monitor, browser, tmp_path):
+    url, env = monitor
+    run = start("rths", "run", str(SINE), *LOCKSTEP, "--set", "target.duration_s=120", "--out", str(tmp_path / "runs"), env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while _state(url)["snapshot"].get("state") != "RUNNING":
+            assert run.poll() is None, run.stderr.read()
+            assert time.monotonic() < deadline, "the run never published RUNNING"
+            time.sleep(0.2)
+        browser.navigate(url, settle_s=2.0)
+        first = browser.evaluate("[document.getElementById('cycle').textContent, "
+                                 "document.getElementById('seq').textContent, document.getElementById('state').textContent]")
+        time.sleep(1.5)
+        second = browser.evaluate("[document.getElementById('cycle').textContent, "
+                                  "document.getElementById('seq').textContent, document.getElementById('rate').textContent]")
+        assert first[2] == "RUNNING"
+        assert int(second[0]) > int(first[0]) > 0, (first, second)  # the cycle counter moves
+        assert int(second[1]) > int(first[1]), (first, second)      # so do the updates
+        numbers = browser.evaluate("document.getElementById('numbers').innerText")
+        j2 = next(line for line in numbers.splitlines() if line.startswith("J2"))
+        assert float(j2.split()[-1]) > 0.0, numbers                 # a running J2, not the dash
+        shot = os.environ.get("RTHS_MONITOR_SCREENSHOT")
+        if shot:
+            browser.screenshot(Path(shot))
+        print(f"page updates/s during the run: {second[2]}")
+        browser.evaluate("document.getElementById('stop').click()")
+        out, err = run.communicate(timeout=120)
+    finally:
+        _end(run)
+    assert "STOP sent" in browser.evaluate("document.getElementById('stopmsg').textContent")
+    metrics = json.loads(out)
+    assert metrics["final_state"] == "ABORT" and metrics["abort_reason"] == "interrupted", metrics
+    run_dir = Path(metrics["run_dir"])
+    for name in ("config.toml", "run.json", "telemetry.bin", "telemetry.schema.json", "events.jsonl",
+                 "metrics.json", "frames.bin"):
+        assert (run_dir / name).exists(), name
+    events = read_events(run_dir)
+    stop = [e for e in events if e.get("kind") == "state" and e.get("state") == "ABORT"]
+    assert stop and stop[0]["reason"] == "interrupted", events
+    assert stop[0]["previous"] == "RUNNING"  # stopped mid-test, not after it ended
+    tel = read_telemetry(run_dir)
+    assert 0 < len(tel) < 120_000            # the test did not run to its end
+    assert json.loads((run_dir / "run.json").read_text())["monitor"]["stop_requests"] == 1
+    # the rig was released the graded way: hold, then stop (what Ctrl-C does)
+    rig = [e.get("rig_state") for e in events if e.get("kind") == "rig_state"]
+    assert rig[-1] == "OFF", rig
+
+
+@needs_chromium
+def test_finished_run_replays_with_a_time_slider(tmp_path, browser):
+    runs = tmp_path / "runs"
+    out = subprocess.run(
+        [*start_args("rths"), "run", str(SINE), *LOCKSTEP, "--set", "target.duration_s=3", "--out", str(runs)],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "RTHS_MONITOR": "0"})
+    assert out.returncode == 0, out.stderr
+    run_dir = json.loads(out.stdout)["run_dir"]
+    proc = start("rths", "monitor", run_dir, "--port", "0")
+    try:
+        url = _url_of(proc)
+        browser.navigate(url, settle_s=2.0)
+        end = browser.evaluate("document.getElementById('tnow').textContent")
+        assert browser.evaluate("document.getElementById('stop').disabled") is True
+        browser.evaluate("const s = document.getElementById('slider'); s.value = 1.0; "
+                         "s.dispatchEvent(new Event('input'))")
+        time.sleep(1.0)
+        at_one = browser.evaluate("document.getElementById('tnow').textContent")
+        state = browser.evaluate("document.getElementById('state').textContent")
+        base, token = url.split("/?token=")
+        assert _status(base + "/api/stop", "POST", {"X-RTHS-Token": token}) == 409
+    finally:
+        _end(proc)
+    assert float(end) > 3.0 and float(at_one) == pytest.approx(1.0), (end, at_one)
+    assert state == "RAMP_IN" or state == "RUNNING", state  # 1 s in: ramp-in is 0.5 s, so RUNNING
+
+
+def start_args(name: str) -> list[str]:
+    from tests.conftest import program
+
+    return program(name)

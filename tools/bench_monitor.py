@@ -1,0 +1,151 @@
+#!/usr/bin/env python3
+"""What the live monitor costs the loop (issue 15): a microbenchmark of the publisher, then real-time runs
+with and without the page open, interleaved.
+
+1. ``cycle()`` of :class:`controller.monitor.publisher.MonitorPublisher` with a record as wide as an OSI +
+   MCS run's, to a live UDP socket on 127.0.0.1 that nobody reads (the kernel queues, then drops): blocks
+   of 20,000 calls alternating with blocks of the same loop without the call; ns per cycle (median of
+   blocks) and the per-publish cost (p50 / p99 / max of one ``publish()``).
+2. ``--runs N``: N pairs of the same real-time test (``rig-sim run`` + ``rths run``, the tools/bench_loop.py
+   test: multisine, OSI, MCS+PID), one without any monitor (``RTHS_MONITOR=0``) and one with
+   ``rths monitor`` serving a headless Chromium that has the page open, alternating; period error p99 and
+   compute p50 from each run's metrics.json.
+
+    python tools/bench_monitor.py --runs 3 --duration 20
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_loop import TEST  # noqa: E402  (the same test as the loop benchmark)
+
+
+def micro(blocks: int = 30, n: int = 20000) -> None:
+    from controller.monitor.publisher import MonitorPublisher
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    cols = [f"c{i}" for i in range(40)]  # 14 base + law_* + comp_* of an OSI + MCS run: about 40
+    pub = MonitorPublisher(sink.getsockname()[1], "0" * 32, cols, 1000.0)
+    pub.attach(lambda: {"state": "RUNNING", "cycle": 1, "classes": {"valid": 1, "crc_error": 0}, "stalls": 0})
+    rec = tuple(float(i) * 1.000001 for i in range(40))
+    clock = time.perf_counter_ns
+    with_ns, without_ns = [], []
+    for _ in range(blocks):
+        t0 = clock()
+        for _ in range(n):
+            pass
+        without_ns.append((clock() - t0) / n)
+        cycle = pub.cycle
+        t0 = clock()
+        for _ in range(n):
+            cycle(rec)
+        with_ns.append((clock() - t0) / n)
+    one = []
+    for _ in range(2000):
+        for _ in range(pub.decimate * 2):
+            pub._rows.extend(rec)
+            pub._n_rows += 1
+        t0 = clock()
+        pub.publish()
+        one.append((clock() - t0) / 1e3)
+    one.sort()
+    extra = statistics.median(with_ns) - statistics.median(without_ns)
+    print(f"publisher: {extra:.0f} ns per cycle added (median of {blocks} interleaved blocks of {n}; "
+          f"publish every {pub.publish_every} cycles, a row every {pub.decimate}); one publish() p50 "
+          f"{one[len(one) // 2]:.1f} / p99 {one[int(0.99 * len(one))]:.1f} / max {one[-1]:.1f} µs; "
+          f"sent {pub.sent}, dropped {pub.dropped}", flush=True)
+
+
+def _run(test: Path, out: Path, env: dict) -> dict:
+    rig = subprocess.Popen([sys.executable, "-m", "rig_sim", "run", "--quiet", "--rate", "1000"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        rig.stdout.readline()
+        res = subprocess.run([sys.executable, "-m", "controller", "run", str(test), "--json", "--quiet",
+                              "--out", str(out)], capture_output=True, text=True, env=env)
+    finally:
+        rig.send_signal(signal.SIGTERM)
+        rig.wait(timeout=30)
+    return json.loads(res.stdout)
+
+
+def runs(n: int, duration: float) -> None:
+    out = Path(tempfile.mkdtemp(prefix="bench_monitor_"))
+    test = out / "loop_1000.toml"
+    test.write_text(TEST.format(rate=1000.0, duration=duration, timeout_cycles=200))
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        raise SystemExit("no chromium: the page cannot be opened")
+    base = dict(os.environ)
+    print("| run | page | cycles | period error p99 (µs) | compute p50 (µs) | late > 0.5 ms | monitor publishes "
+          "/ dropped | final |")
+    print("|---|---|---|---|---|---|---|---|")
+    rows: dict[bool, list] = {False: [], True: []}
+    for k in range(n):
+        for page in (False, True):
+            env = dict(base)
+            procs = []
+            if page:
+                env["RTHS_MONITOR_FILE"] = str(out / "monitor.json")
+                mon = subprocess.Popen([sys.executable, "-m", "controller", "monitor", "--port", "0"],
+                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+                procs.append(mon)
+                url = next(line.split()[1] for line in mon.stdout if line.startswith("open http://"))
+                profile = tempfile.mkdtemp(prefix="bench_monitor_chromium_")
+                procs.append(subprocess.Popen([chromium, "--headless=new", "--no-sandbox", "--disable-gpu",
+                                               f"--user-data-dir={profile}", "--window-size=1400,1000", url],
+                                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                time.sleep(3.0)  # the page loaded and polling
+            else:
+                env["RTHS_MONITOR"] = "0"
+            try:
+                m = _run(test, out, env)
+            finally:
+                for p in reversed(procs):
+                    p.terminate()
+                    p.wait(timeout=20)
+            t = m["timing"]
+            info = json.loads((Path(m["run_dir"]) / "run.json").read_text()).get("monitor") or {}
+            rows[page].append((t["period_error_us"]["p99"], t["compute_us"]["p50"]))
+            print(f"| {k + 1} | {'open' if page else 'none'} | {t['cycles']} | {t['period_error_us']['p99']:.0f} | "
+                  f"{t['compute_us']['p50']:.1f} | {t['late_over_0_5ms']} | {info.get('publishes', '-')} / "
+                  f"{info.get('dropped', '-')} | {m['final_state']} |", flush=True)
+            time.sleep(2.0)
+    for page in (False, True):
+        pe = statistics.median(r[0] for r in rows[page])
+        cu = statistics.median(r[1] for r in rows[page])
+        print(f"median over runs, page {'open' if page else 'none'}: period error p99 {pe:.0f} µs, "
+              f"compute p50 {cu:.1f} µs")
+    print(f"\nrun folders: {out}", file=sys.stderr)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=0, help="pairs of real-time runs (0: microbenchmark only)")
+    ap.add_argument("--duration", type=float, default=20.0)
+    args = ap.parse_args()
+    from controller.commands.machine import calibrate, calibration_line
+
+    print(calibration_line(calibrate()), flush=True)
+    print(f"load average {os.getloadavg()[0]:.2f}", flush=True)
+    micro()
+    if args.runs:
+        runs(args.runs, args.duration)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
