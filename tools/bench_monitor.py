@@ -8,8 +8,8 @@ with and without the page open, interleaved.
    blocks) and the per-publish cost (p50 / p99 / max of one ``publish()``).
 2. ``--runs N``: N pairs of the same real-time test (``rig-sim run`` + ``rths run``, the tools/bench_loop.py
    test: multisine, OSI, MCS+PID), one without any monitor (``RTHS_MONITOR=0``) and one with
-   ``rths monitor`` serving a headless Chromium that has the page open, alternating; period error p99 and
-   compute p50 from each run's metrics.json.
+   ``rths monitor`` serving a headless Chromium that has the page open (it reports its update rate),
+   alternating; period error p99 and compute p50 from each run's metrics.json.
 
     python tools/bench_monitor.py --runs 3 --duration 20
 """
@@ -29,7 +29,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_loop import TEST  # noqa: E402  (the same test as the loop benchmark)
+
+from tests.kits.browser import Chromium  # noqa: E402  (headless Chromium over DevTools)
 
 
 def micro(blocks: int = 30, n: int = 20000) -> None:
@@ -91,8 +94,8 @@ def runs(n: int, duration: float) -> None:
         raise SystemExit("no chromium: the page cannot be opened")
     base = dict(os.environ)
     print("| run | page | cycles | period error p99 (µs) | compute p50 (µs) | late > 0.5 ms | monitor publishes "
-          "/ dropped | final |")
-    print("|---|---|---|---|---|---|---|---|")
+          "/ dropped | page updates/s | final |")
+    print("|---|---|---|---|---|---|---|---|---|")
     rows: dict[bool, list] = {False: [], True: []}
     for k in range(n):
         for page in (False, True):
@@ -104,16 +107,18 @@ def runs(n: int, duration: float) -> None:
                                        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
                 procs.append(mon)
                 url = next(line.split()[1] for line in mon.stdout if line.startswith("open http://"))
-                profile = tempfile.mkdtemp(prefix="bench_monitor_chromium_")
-                procs.append(subprocess.Popen([chromium, "--headless=new", "--no-sandbox", "--disable-gpu",
-                                               f"--user-data-dir={profile}", "--window-size=1400,1000", url],
-                                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-                time.sleep(3.0)  # the page loaded and polling
+                browser = Chromium(chromium)
+                browser.navigate(url, settle_s=3.0)  # the page loaded and polling
             else:
                 env["RTHS_MONITOR"] = "0"
+            page_rate = "-"
             try:
                 m = _run(test, out, env)
+                if page:  # what the page counted: updates drawn per second since it opened
+                    page_rate = browser.evaluate("document.getElementById('rate').textContent")
             finally:
+                if page:
+                    browser.close()
                 for p in reversed(procs):
                     p.terminate()
                     p.wait(timeout=20)
@@ -122,7 +127,7 @@ def runs(n: int, duration: float) -> None:
             rows[page].append((t["period_error_us"]["p99"], t["compute_us"]["p50"]))
             print(f"| {k + 1} | {'open' if page else 'none'} | {t['cycles']} | {t['period_error_us']['p99']:.0f} | "
                   f"{t['compute_us']['p50']:.1f} | {t['late_over_0_5ms']} | {info.get('publishes', '-')} / "
-                  f"{info.get('dropped', '-')} | {m['final_state']} |", flush=True)
+                  f"{info.get('dropped', '-')} | {page_rate} | {m['final_state']} |", flush=True)
             time.sleep(2.0)
     for page in (False, True):
         pe = statistics.median(r[0] for r in rows[page])

@@ -100,7 +100,8 @@ def test_token_is_required_for_every_request(monitor, browser):
 @needs_chromium
 def test_page_follows_a_lockstep_run_and_its_stop_ramps_out(monitor, browser, tmp_path):
     url, env = monitor
-    run = start("rths", "run", str(SINE), *LOCKSTEP, "--set", "target.duration_s=120", "--out", str(tmp_path / "runs"), env=env)
+    run = start("rths", "run", str(SINE), *LOCKSTEP, "--set", "target.duration_s=120",
+                "--out", str(tmp_path / "runs"), env=env)
     try:
         deadline = time.monotonic() + 120
         while _state(url)["snapshot"].get("state") != "RUNNING":
@@ -108,11 +109,10 @@ def test_page_follows_a_lockstep_run_and_its_stop_ramps_out(monitor, browser, tm
             assert time.monotonic() < deadline, "the run never published RUNNING"
             time.sleep(0.2)
         browser.navigate(url, settle_s=2.0)
-        first = browser.evaluate("[document.getElementById('cycle').textContent, "
-                                 "document.getElementById('seq').textContent, document.getElementById('state').textContent]")
+        texts = "['cycle', 'seq', '{}'].map((id) => document.getElementById(id).textContent)"
+        first = browser.evaluate(texts.format("state"))
         time.sleep(1.5)
-        second = browser.evaluate("[document.getElementById('cycle').textContent, "
-                                  "document.getElementById('seq').textContent, document.getElementById('rate').textContent]")
+        second = browser.evaluate(texts.format("rate"))
         assert first[2] == "RUNNING"
         assert int(second[0]) > int(first[0]) > 0, (first, second)  # the cycle counter moves
         assert int(second[1]) > int(first[1]), (first, second)      # so do the updates
