@@ -10,8 +10,12 @@ from rths_common.errors import ConfigError
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
+    import os
+
     from controller.monitor import channel, server
 
+    # the page is for people; the loop and the rig simulator on the same cores come first
+    os.nice(args.nice)
     if args.run_dir:
         run_dir = Path(args.run_dir)
         if not (run_dir / "telemetry.schema.json").exists():

@@ -131,6 +131,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("run_dir", metavar="RUN_DIR", nargs="?", help="a run folder: replay it with a time slider")
     p.add_argument("--port", type=int, default=8765, help="HTTP port on 127.0.0.1 (0: any free one)")
     p.add_argument("--file", help="discovery file (default $RTHS_MONITOR_FILE or ~/.rths/monitor.json)")
+    p.add_argument("--nice", type=int, default=10,
+                   help="lower the monitor's priority by this much (default 10: the loop and rig come first)")
     p.set_defaults(func=monitor.cmd_monitor)
 
     p = sub.add_parser(

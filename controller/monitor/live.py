@@ -36,6 +36,7 @@ class LiveFeed:
         self._last_cycle = -1
         self.received = 0
         self.rejected = 0
+        self._cache: tuple[tuple, dict[str, Any]] | None = None
         self.run_id = 0  # +1 per test seen (the page starts its plots afresh)
         self._dt_s = 1.0 / HISTORY_HZ
         self._thread = threading.Thread(target=self._receive, name="monitor-feed", daemon=True)
@@ -102,15 +103,20 @@ class LiveFeed:
         with self._lock:
             if run_id != self.run_id:
                 after_t_s = None
+            key = (self.received, after_t_s)
+            if self._cache is not None and self._cache[0] == key:
+                return self._cache[1]  # polled again before the next datagram: the same answer
             cols = {name: self._rows[:, i] for i, name in enumerate(self.columns)}
             floors = None
             if self._floors:
                 t, f = zip(*self._floors)
                 floors = {"t_s": list(t), "floors_m": [list(x) for x in f]}
-            return build_view(cols, dt_s=self._dt_s, score=self._score, snapshot=self._snapshot, mode="live",
+            view = build_view(cols, dt_s=self._dt_s, score=self._score, snapshot=self._snapshot, mode="live",
                               seq=self.received, floors=floors, after_t_s=after_t_s,
                               extra={"monitor": {"received": self.received, "rejected": self.rejected},
                                      "connected": self._controller is not None, "run_id": self.run_id})
+            self._cache = (key, view)
+            return view
 
     def stop(self) -> bool:
         """Send STOP to the controller that published last; False when none has."""
