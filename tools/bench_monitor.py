@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_loop import TEST  # noqa: E402  (the same test as the loop benchmark)
 
-from tests.kits.browser import Chromium  # noqa: E402  (headless Chromium over DevTools)
+from tests.kits.browser import Chromium, group_cpu_s  # noqa: E402  (headless Chromium over DevTools)
 
 
 def micro(blocks: int = 30, n: int = 20000) -> None:
@@ -94,8 +94,8 @@ def runs(n: int, duration: float) -> None:
         raise SystemExit("no chromium: the page cannot be opened")
     base = dict(os.environ)
     print("| run | page | cycles | period error p99 (µs) | compute p50 (µs) | late > 0.5 ms | monitor publishes "
-          "/ dropped | page updates/s | final |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "/ dropped | page updates/s | browser + monitor CPU (of one core) | final |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     rows: dict[bool, list] = {False: [], True: []}
     for k in range(n):
         for page in (False, True):
@@ -104,18 +104,23 @@ def runs(n: int, duration: float) -> None:
             if page:
                 env["RTHS_MONITOR_FILE"] = str(out / "monitor.json")
                 mon = subprocess.Popen([sys.executable, "-m", "controller", "monitor", "--port", "0"],
-                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
+                                       start_new_session=True)
                 procs.append(mon)
                 url = next(line.split()[1] for line in mon.stdout if line.startswith("open http://"))
                 browser = Chromium(chromium)
                 browser.navigate(url, settle_s=3.0)  # the page loaded and polling
             else:
                 env["RTHS_MONITOR"] = "0"
-            page_rate = "-"
+            page_rate = cpu = "-"
             try:
+                if page:
+                    cpu0, wall0 = browser.cpu_s() + group_cpu_s(mon.pid), time.monotonic()
                 m = _run(test, out, env)
                 if page:  # what the page counted: updates drawn per second since it opened
                     page_rate = browser.evaluate("document.getElementById('rate').textContent")
+                    used = browser.cpu_s() + group_cpu_s(mon.pid) - cpu0
+                    cpu = f"{100 * used / (time.monotonic() - wall0):.0f} %"
             finally:
                 if page:
                     browser.close()
@@ -127,7 +132,8 @@ def runs(n: int, duration: float) -> None:
             rows[page].append((t["period_error_us"]["p99"], t["compute_us"]["p50"]))
             print(f"| {k + 1} | {'open' if page else 'none'} | {t['cycles']} | {t['period_error_us']['p99']:.0f} | "
                   f"{t['compute_us']['p50']:.1f} | {t['late_over_0_5ms']} | {info.get('publishes', '-')} / "
-                  f"{info.get('dropped', '-')} | {page_rate} | {m['final_state']} |", flush=True)
+                  f"{info.get('dropped', '-')} | {page_rate} | {cpu} | {m['final_state']} "
+                  f"{m.get('abort_reason') or ''} |", flush=True)
             time.sleep(2.0)
     for page in (False, True):
         pe = statistics.median(r[0] for r in rows[page])

@@ -37,7 +37,7 @@ class Chromium:
              "--disable-extensions", "--disable-background-networking", f"--user-data-dir={self._profile.name}",
              f"--window-size={width},{height}", "--remote-debugging-address=127.0.0.1",
              "--remote-debugging-port=0", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # its own group
         port_file = Path(self._profile.name) / "DevToolsActivePort"
         deadline = time.monotonic() + timeout_s
         while not (port_file.exists() and port_file.read_text().strip()):
@@ -72,6 +72,10 @@ class Chromium:
             raise RuntimeError(f"page script failed: {result['exceptionDetails']}")
         return result["result"].get("value")
 
+    def cpu_s(self) -> float:
+        """CPU seconds used so far by the browser's processes (its process group), from /proc."""
+        return group_cpu_s(self.proc.pid)
+
     def screenshot(self, path: Path) -> None:
         data = self.call("Page.captureScreenshot", format="png")["data"]
         Path(path).write_bytes(base64.b64decode(data))
@@ -89,3 +93,21 @@ class Chromium:
                     self.proc.kill()
                     self.proc.wait()
             self._profile.cleanup()
+
+
+def group_cpu_s(pgid: int) -> float:
+    """user + system CPU seconds of the live processes in process group ``pgid`` (Linux /proc)."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid:  # fields after the command: state ppid pgrp ... utime(12) stime(13)
+            total += int(fields[11]) + int(fields[12])
+    return total / tick
