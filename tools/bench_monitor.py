@@ -94,7 +94,7 @@ def runs(n: int, duration: float) -> None:
         raise SystemExit("no chromium: the page cannot be opened")
     base = dict(os.environ)
     print("| run | page | cycles | period error p99 (µs) | compute p50 (µs) | late > 0.5 ms | monitor publishes "
-          "/ dropped | page updates/s | browser + monitor CPU (of one core) | final |")
+          "/ dropped | page updates/s (1 / median gap) | browser + monitor CPU (of one core) | final |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     rows: dict[bool, list] = {False: [], True: []}
     for k in range(n):
@@ -118,7 +118,9 @@ def runs(n: int, duration: float) -> None:
                     cpu0, wall0 = browser.cpu_s() + group_cpu_s(mon.pid), time.monotonic()
                 m = _run(test, out, env)
                 if page:  # what the page counted: updates drawn per second since it opened
-                    page_rate = browser.evaluate("document.getElementById('rate').textContent")
+                    st = browser.evaluate("window.rthsStats()")
+                    page_rate = (f"{1000 / st['median_interval_ms']:.1f} (p90 gap {st['p90_interval_ms']:.0f} ms)"
+                                 if st["median_interval_ms"] else "-")
                     used = browser.cpu_s() + group_cpu_s(mon.pid) - cpu0
                     cpu = f"{100 * used / (time.monotonic() - wall0):.0f} %"
             finally:

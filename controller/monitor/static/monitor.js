@@ -23,7 +23,7 @@
   plots.p_phase = new uPlot({ mode: 2, width: W(), height: 170, legend: { live: false },
     scales: { x: { time: false, auto: true }, y: { auto: true } }, axes: [{}, { size: 60 }],
     series: [{}, { label: "measured vs target", stroke: "#d62728", fill: "#d62728",
-      points: { show: true, size: 2 }, paths: () => null }] }, [null, [[], []]], $("p_phase"));
+      points: { show: false }, paths: uPlot.paths.points() }] }, [null, [[], []]], $("p_phase"));
 
   function fmt(v, d) { return (v === null || v === undefined || Number.isNaN(v)) ? "–" : (typeof v === "number" ? v.toFixed(d === undefined ? 3 : d) : String(v)); }
   function rows(el, obj) { el.innerHTML = Object.entries(obj).map(([k, v]) => `<tr><td>${k}</td><td class="v">${v}</td></tr>`).join(""); }
@@ -31,6 +31,13 @@
 
   let mode = null, lastSeq = -1, updates = 0, t0 = performance.now(), busy = false, sliderT = null;
   let buf = {}, runId = null;
+  const draws = [];  // times of the draws of the last 2 s (the rate shown)
+  const gaps = [];   // intervals between draws (ms), for window.rthsStats()
+  window.rthsStats = () => {
+    const g = gaps.filter((x) => x < 1000).sort((a, b) => a - b);  // gaps of 1 s and more: no test publishing
+    return { draws: updates, median_interval_ms: g.length ? g[Math.floor(g.length / 2)] : null,
+             p90_interval_ms: g.length ? g[Math.floor(0.9 * g.length)] : null };
+  };
   // live: the server sends the samples after the last one the page has; the page keeps 10 s of them
   function merge(d) {
     if (mode !== "live" || d.run_id !== runId) { buf = {}; runId = d.run_id; }
@@ -51,8 +58,9 @@
     $("seq").textContent = d.seq;
     const t = s.t_s || [];
     const safe = (a) => (a || t.map(() => null));
-    plots.p_track.setData([t, safe(s.target_m), safe(s.measured_m)]);
-    plots.p_err.setData([t, safe(s.error_m)]);
+    const mm = (a) => safe(a).map((v) => v === null ? null : 1e3 * v);  // displacements are plotted in mm
+    plots.p_track.setData([t, mm(s.target_m), mm(s.measured_m)]);
+    plots.p_err.setData([t, mm(s.error_m)]);
     plots.p_valve.setData([t, safe(s.valve_v), safe(s.force_n)]);
     plots.p_osi.setData([t, safe(s.osi_theta_norm), safe(s.osi_cov_trace), safe(s.osi_est_delay_s).map((v) => v === null ? null : 1e3 * v), safe(s.osi_healthy)]);
     plots.p_time.setData([t, safe(s.compute_us), safe(s.lateness_us)]);
@@ -60,9 +68,9 @@
     $("hybrid1").style.display = hyb ? "" : "none";
     if (hyb) {
       const ft = d.floors.t_s, fm = d.floors.floors_m, nf = fm[0].length;
-      plots.p_floors.setData([ft].concat([0, 1, 2, 3, 4].map((j) => j < nf ? fm.map((r) => r[j]) : ft.map(() => null))));
+      plots.p_floors.setData([ft].concat([0, 1, 2, 3, 4].map((j) => j < nf ? fm.map((r) => 1e3 * r[j]) : ft.map(() => null))));
     }
-    plots.p_phase.setData([null, [safe(s.target_m), safe(s.measured_m)]]);
+    plots.p_phase.setData([null, [mm(s.target_m), mm(s.measured_m)]]);
     const late = (snap.indications || {}).late || 0;
     rows($("numbers"), {
       "J1 (window, ms)": fmt(n.J1_window_ms, 2), "J2 running (%)": fmt(n.J2_running_pct, 2),
@@ -91,8 +99,13 @@
             $("slider").max = d.duration_s; $("slider").value = d.duration_s; }
         }
         if (mode === "run") $("tnow").textContent = fmt(d.t_s, 2);
-        if (d.seq !== lastSeq || mode === "run") { lastSeq = d.seq; updates++; draw(d); }
-        $("rate").textContent = (1000 * updates / (performance.now() - t0)).toFixed(1);
+        const now = performance.now();
+        if (d.seq !== lastSeq || mode === "run") {
+          if (draws.length) { gaps.push(now - draws[draws.length - 1]); if (gaps.length > 5000) gaps.shift(); }
+          lastSeq = d.seq; updates++; draws.push(now); draw(d);
+        }
+        while (draws.length && draws[0] < now - 2000) draws.shift();
+        $("rate").textContent = (draws.length / Math.min(2, (now - t0) / 1000)).toFixed(1);  // over the last 2 s
       }
     } catch (e) { /* the monitor restarted or the page is closing: try again next tick */ }
     busy = false;
