@@ -56,7 +56,7 @@ def main() -> int:
         browser.navigate(url, settle_s=args.wait)
         browser.screenshot(Path(args.out))
         rate = browser.evaluate("document.getElementById('rate').textContent")
-        print(f"screenshot: {args.out}; page: {rate} updates/s")
+        print(f"screenshot: {args.out}; page: {rate} updates/s; {browser.evaluate('window.rthsStats()')}")
         browser.evaluate("document.getElementById('stop').click()")
         out, _ = run.communicate(timeout=120)
         m = json.loads(out)

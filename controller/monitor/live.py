@@ -86,8 +86,9 @@ class LiveFeed:
                     self._score.add(c["target_m"], c["measured_m"], c["state"])
                 if "t_s" in c and len(rows) > 1:
                     self._dt_s = float(rows[1, columns.index("t_s")] - rows[0, columns.index("t_s")]) or self._dt_s
-            if "floors_m" in snap:
-                self._floors.append((snap.get("t_sub_s", 0.0), snap["floors_m"]))
+            if "floors_m" in snap and len(self._rows) and "t_s" in self.columns:
+                # on the telemetry's clock (the last sample of this datagram): the page merges both alike
+                self._floors.append((float(self._rows[-1, self.columns.index("t_s")]), snap["floors_m"]))
 
     def _start_run(self, columns: tuple[str, ...], addr) -> None:
         self.columns = columns
@@ -108,8 +109,9 @@ class LiveFeed:
                 return self._cache[1]  # polled again before the next datagram: the same answer
             cols = {name: self._rows[:, i] for i, name in enumerate(self.columns)}
             floors = None
-            if self._floors:
-                t, f = zip(*self._floors)
+            fresh = [e for e in self._floors if after_t_s is None or e[0] > after_t_s]
+            if fresh:
+                t, f = zip(*fresh)
                 floors = {"t_s": list(t), "floors_m": [list(x) for x in f]}
             view = build_view(cols, dt_s=self._dt_s, score=self._score, snapshot=self._snapshot, mode="live",
                               seq=self.received, floors=floors, after_t_s=after_t_s,

@@ -47,7 +47,10 @@ class MonitorServer(ThreadingHTTPServer):
 
 class _Handler(BaseHTTPRequestHandler):
     server: MonitorServer
-    protocol_version = "HTTP/1.1"
+    protocol_version = "HTTP/1.1"  # one kept-alive connection per page for its polls
+    # headers and body go out as two writes: with Nagle's algorithm the body waited for the browser's
+    # delayed ACK (~40 ms per poll, the page drew 7-11 times a second instead of 25)
+    disable_nagle_algorithm = True
 
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (the base class's name)
         log.debug("%s " + format, self.address_string(), *args)

@@ -64,13 +64,13 @@ def build_view(cols: Mapping[str, np.ndarray], *, dt_s: float, score: RunningSco
     first = 0 if after_t_s is None else int(np.searchsorted(t_all, after_t_s, side="right"))
     for name, col in PLOTTED:
         if col in cols:
-            series[name] = np.asarray(cols[col], dtype=float)[first:].tolist()
+            series[name] = _finite_list(np.asarray(cols[col], dtype=float)[first:])
     numbers: dict[str, Any] = {"J2_running_pct": score.j2_pct(), "samples_scored": score.n}
     t = cols.get("target_m")
     m = cols.get("measured_m")
     state = cols.get("state")
     if t is not None and m is not None and len(t):
-        series["error_m"] = (np.asarray(m, float) - np.asarray(t, float))[first:].tolist()
+        series["error_m"] = _finite_list((np.asarray(m, float) - np.asarray(t, float))[first:])
         run = (np.asarray(state) == RUNNING_CODE) if state is not None else np.ones(len(t), bool)
         numbers["J1_window_ms"] = math.nan
         if run.sum() > 50:
@@ -87,8 +87,18 @@ def build_view(cols: Mapping[str, np.ndarray], *, dt_s: float, score: RunningSco
         numbers["period_error_p99_us"] = float(np.percentile(err, 99)) if err.size else math.nan
         comp = np.asarray(cols.get("compute_us", []), float)
         numbers["compute_p50_us"] = float(np.median(comp)) if comp.size else math.nan
-    out = {"mode": mode, "seq": seq, "snapshot": dict(snapshot), "series": series, "numbers": numbers,
-           "floors": dict(floors) if floors else None}
-    if extra:
-        out.update(extra)
-    return sanitize(out)
+    # the series are JSON-safe already (_finite_list): no second walk over thousands of floats per poll
+    out = sanitize({"mode": mode, "seq": seq, "snapshot": dict(snapshot), "numbers": numbers,
+                    "floors": dict(floors) if floors else None, **(extra or {})})
+    out["series"] = series
+    return out
+
+
+def _finite_list(a: np.ndarray) -> list:
+    """``a`` as a list with None for NaN and ±inf (JSON has neither)."""
+    finite = np.isfinite(a)
+    if finite.all():
+        return a.tolist()
+    out = a.astype(object)
+    out[~finite] = None
+    return out.tolist()

@@ -30,23 +30,32 @@
   const RIG = { 0: "OFF", 1: "ARMED", 2: "RUNNING", 3: "FAULT" };
 
   let mode = null, lastSeq = -1, updates = 0, t0 = performance.now(), busy = false, sliderT = null;
-  let buf = {}, runId = null;
+  let buf = {}, fbuf = {}, runId = null;  // fbuf: the floors (hybrid tests)
   const draws = [];  // times of the draws of the last 2 s (the rate shown)
   const gaps = [];   // intervals between draws (ms), for window.rthsStats()
+  const drawMs = []; // time one draw takes (ms)
+  const fetchMs = []; // time one poll takes (ms)
+  const med = (a) => a.length ? a.slice().sort((x, y) => x - y)[Math.floor(a.length / 2)] : null;
   window.rthsStats = () => {
     const g = gaps.filter((x) => x < 1000).sort((a, b) => a - b);  // gaps of 1 s and more: no test publishing
     return { draws: updates, median_interval_ms: g.length ? g[Math.floor(g.length / 2)] : null,
-             p90_interval_ms: g.length ? g[Math.floor(0.9 * g.length)] : null };
+             p90_interval_ms: g.length ? g[Math.floor(0.9 * g.length)] : null,
+             median_draw_ms: med(drawMs), median_poll_ms: med(fetchMs), polls: fetchMs.length,
+             visibility: document.visibilityState };
   };
   // live: the server sends the samples after the last one the page has; the page keeps 10 s of them
   function merge(d) {
-    if (mode !== "live" || d.run_id !== runId) { buf = {}; runId = d.run_id; }
+    if (mode !== "live" || d.run_id !== runId) { buf = {}; fbuf = {}; runId = d.run_id; }
     for (const [k, v] of Object.entries(d.series)) buf[k] = (buf[k] || []).concat(v);
+    if (d.floors) { fbuf.t_s = (fbuf.t_s || []).concat(d.floors.t_s); fbuf.floors_m = (fbuf.floors_m || []).concat(d.floors.floors_m); }
     const t = buf.t_s || [];
     if (t.length) {
       const cut = t[t.length - 1] - 10.0;
       let i = 0; while (i < t.length && t[i] < cut) i++;
       if (i) for (const k of Object.keys(buf)) buf[k] = buf[k].slice(i);
+      const ft = fbuf.t_s || [];
+      let j = 0; while (j < ft.length && ft[j] < cut) j++;
+      if (j) { fbuf.t_s = ft.slice(j); fbuf.floors_m = fbuf.floors_m.slice(j); }
     }
   }
   function draw(d) {
@@ -64,13 +73,14 @@
     plots.p_valve.setData([t, safe(s.valve_v), safe(s.force_n)]);
     plots.p_osi.setData([t, safe(s.osi_theta_norm), safe(s.osi_cov_trace), safe(s.osi_est_delay_s).map((v) => v === null ? null : 1e3 * v), safe(s.osi_healthy)]);
     plots.p_time.setData([t, safe(s.compute_us), safe(s.lateness_us)]);
-    const hyb = d.floors && d.floors.t_s && d.floors.t_s.length;
+    const hyb = fbuf.t_s && fbuf.t_s.length;
     $("hybrid1").style.display = hyb ? "" : "none";
     if (hyb) {
-      const ft = d.floors.t_s, fm = d.floors.floors_m, nf = fm[0].length;
+      const ft = fbuf.t_s, fm = fbuf.floors_m, nf = fm[0].length;
       plots.p_floors.setData([ft].concat([0, 1, 2, 3, 4].map((j) => j < nf ? fm.map((r) => 1e3 * r[j]) : ft.map(() => null))));
     }
-    plots.p_phase.setData([null, [mm(s.target_m), mm(s.measured_m)]]);
+    const recent = Math.max(0, t.length - 200);  // the last 2 s at 100 Hz
+    plots.p_phase.setData([null, [mm(s.target_m).slice(recent), mm(s.measured_m).slice(recent)]]);
     const late = (snap.indications || {}).late || 0;
     rows($("numbers"), {
       "J1 (window, ms)": fmt(n.J1_window_ms, 2), "J2 running (%)": fmt(n.J2_running_pct, 2),
@@ -90,7 +100,9 @@
       const last = buf.t_s && buf.t_s.length ? buf.t_s[buf.t_s.length - 1] : null;
       const url = "/api/state" + (mode === "run" ? (sliderT !== null ? "?t=" + sliderT : "")
         : (last !== null ? "?after=" + last + "&run=" + runId : ""));
+      const f0 = performance.now();
       const r = await fetch(url, { headers: hdr, cache: "no-store" });
+      fetchMs.push(performance.now() - f0); if (fetchMs.length > 2000) fetchMs.shift();
       if (r.ok) {
         const d = await r.json();
         if (mode === null) {
@@ -102,7 +114,8 @@
         const now = performance.now();
         if (d.seq !== lastSeq || mode === "run") {
           if (draws.length) { gaps.push(now - draws[draws.length - 1]); if (gaps.length > 5000) gaps.shift(); }
-          lastSeq = d.seq; updates++; draws.push(now); draw(d);
+          lastSeq = d.seq; updates++; draws.push(now);
+          const a = performance.now(); draw(d); drawMs.push(performance.now() - a); if (drawMs.length > 2000) drawMs.shift();
         }
         while (draws.length && draws[0] < now - 2000) draws.shift();
         $("rate").textContent = (draws.length / Math.min(2, (now - t0) / 1000)).toFixed(1);  // over the last 2 s
@@ -117,6 +130,14 @@
     $("stopmsg").textContent = d.stop ? "STOP sent: ramping out" : ("STOP refused: " + (d.why || r.status));
     if (d.stop) $("stop").disabled = true;
   });
-  setInterval(poll, 30);  // faster than the 25 Hz publishes: each one is seen
-  poll();
+  // one poll at a time, the next one as soon as this one is drawn but not sooner than 30 ms after the
+  // last start (faster than the 25 Hz publishes, so each one is seen); no timer queue piles up
+  async function pollLoop() {
+    for (;;) {
+      const start = performance.now();
+      await poll();
+      await new Promise((ok) => setTimeout(ok, Math.max(0, 30 - (performance.now() - start))));
+    }
+  }
+  pollLoop();
 })();
