@@ -20,6 +20,7 @@ from urllib.parse import parse_qs, urlsplit
 from controller.monitor import channel
 from controller.monitor.live import LiveFeed
 from controller.monitor.replay import RunReplay
+from rths_common.errors import BusError
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +39,10 @@ class MonitorServer(ThreadingHTTPServer):
         self.token = token
         self.source = source
         self.files = {name: _static(name) for name in STATIC}
-        super().__init__(("127.0.0.1", port), _Handler)
+        try:
+            super().__init__(("127.0.0.1", port), _Handler)
+        except OSError as err:
+            raise BusError(f"cannot serve on 127.0.0.1:{port} ({err.strerror}); --port 0 takes a free port") from err
 
     @property
     def url(self) -> str:
@@ -126,7 +130,11 @@ def open_live(http_port: int, discovery: Path | None = None) -> tuple[MonitorSer
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
     sock.bind(("127.0.0.1", 0))
     feed = LiveFeed(sock, token)
-    server = MonitorServer(http_port, token, feed)
+    try:
+        server = MonitorServer(http_port, token, feed)
+    except BusError:
+        sock.close()
+        raise
     channel.write_discovery(path, sock.getsockname()[1], token, server.url.split("?")[0])
     feed.start()
     return server, path

@@ -145,3 +145,15 @@ def test_discovery_file_is_private_and_a_dead_monitor_is_none(tmp_path):
     path.write_text(json.dumps(data))
     assert channel.read_discovery(path) is None
     assert channel.read_discovery(tmp_path / "none.json") is None
+
+
+def test_a_port_in_use_is_a_clear_error(feed):
+    from controller.monitor.server import MonitorServer
+    from rths_common.errors import BusError
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    with pytest.raises(BusError, match="--port 0"):
+        MonitorServer(taken.getsockname()[1], TOKEN, feed)
+    taken.close()
