@@ -122,11 +122,15 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     p.set_defaults(func=run.cmd_report)
 
     p = sub.add_parser(
-        "demo", help="the seed's virtual substructure test, without and with OSI, and one comparison report",
+        "demo", help="the seed's virtual substructure test: uncompensated, OSI as published, and ours",
         description="Start rig-sim (real time) on the embedded default bus, run the vRTHS partition "
-                    "under El Centro (100 %) uncompensated and with the OSI compensation (one run folder "
-                    "each), write DIR/report.html comparing them and print J1..J9 of both. The rig "
-                    "process is stopped at the end. With -i rigsim the rig runs in-process (lockstep).",
+                    "under El Centro (100 %) three times: uncompensated, with OSI as published (seed "
+                    "Eq. 3, no identification delay) and with OSI with the identification delay (ours); "
+                    "one run folder each, DIR/report.html comparing them (what differs between the "
+                    "cases and what each difference does), and J1..J9 of all three on the terminal. "
+                    "Before anything moves, a machine check says whether this machine holds the rate. "
+                    "The rig process is stopped at the end. With -i rigsim the rig runs in-process "
+                    "(lockstep: fast, deterministic).",
         parents=[*bus_common, par["json"]])
     p.add_argument("--out", "-o", metavar="DIR", help="output folder (default ./demo-<timestamp>)")
     p.add_argument("--no-rt", action="store_true",

@@ -95,7 +95,7 @@ def run_probe(cfg, base_dir: Path | None = None, *, duration_s: float = DEFAULT_
                         cfg.output.chunk_cycles)
         setup = enter_realtime(role="probe", cpu=cpu) if realtime else not_requested("probe", "--no-rt")
         try:
-            clock = DeadlineClock(dt)
+            clock = DeadlineClock(dt, spin_margin_s=cfg.test.spin_share * dt)
             before = mc.read_cpu_times()
             cpu0, wall0 = time.thread_time(), time.perf_counter()
             clock_ns = time.perf_counter_ns

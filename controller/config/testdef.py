@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from controller.control.law import ControlConfig
+from controller.runtime.timing import SPIN_SHARE
 from rths_common.errors import ConfigError
 from rths_common.link.wire import bus_load, protocol_frames_per_s
 from rths_common.tomlconfig import from_mapping, load_toml, param, set_dotted
@@ -56,6 +57,13 @@ class TestSection:
                                doc="real time: when the echo of the last command has not arrived at "
                                    "the start of a cycle, wait up to this long for it (0 = take what "
                                    "is there); must be under half the period")
+    spin_share: float = param(SPIN_SHARE, ge=0.0, le=0.9,
+                              doc="real time: the share of each period the loop spins on the clock before "
+                                  "its deadline (the rest it sleeps). Spinning keeps the CPU warm (faster "
+                                  "cycles, a punctual start) but burns that share of a CPU; on a machine "
+                                  "whose CPU time is capped (a VM with a CPU quota, beside other work) a "
+                                  "lower share can cost fewer stalls than it costs compute "
+                                  "(docs/machine.md)")
 
     def validate(self) -> None:
         if self.echo_wait_s > 0.0 and not self.echo_wait_s < 0.5 / self.rate_hz:

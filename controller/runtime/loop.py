@@ -293,7 +293,7 @@ class ControlLoop(IdlePhases):
         x_home = self.fb_disp_m
         first = self.source.target_m(0) if n_run else x_home
         self._first_target = first
-        clock = DeadlineClock(self.dt_s)
+        clock = DeadlineClock(self.dt_s, spin_margin_s=self.cfg.test.spin_share * self.dt_s)
         self._clock = clock
         clock.start()
         self._last_start_ns = None

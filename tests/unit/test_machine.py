@@ -348,3 +348,42 @@ def test_setup_summary_says_what_was_granted_and_refused():
     assert s.summary() == "real time (rig): granted CPU 0, mlockall; refused SCHED_FIFO 40"
     assert realtime.not_requested("rig", "--no-rt").as_dict()["summary"] == \
         "real time (rig): not requested (--no-rt); normal priority"
+
+
+@pytest.mark.parametrize("share", [0.0, 0.3, 0.65])
+def test_the_tests_spin_share_is_the_loops_spin_margin(tmp_path, monkeypatch, share):
+    """[test] spin_share reaches the clock of the RUNNING phases (and not just the default 65 %)."""
+    from pathlib import Path
+
+    from controller.commands.runner import run_test
+    from controller.config.testdef import load_test
+    from controller.runtime import loop as loop_mod
+
+    margins = []
+
+    class Recording(timing.DeadlineClock):
+        def __init__(self, period_s, **kw):
+            super().__init__(period_s, **kw)
+            margins.append(self.spin_margin_ns)
+
+    monkeypatch.setattr(loop_mod, "DeadlineClock", Recording)
+    repo = Path(__file__).resolve().parents[2]
+    cfg = load_test(repo / "tests" / "files" / "sine_1hz_10mm.toml",
+                    {"test.clock": "lockstep", "test.spin_share": share, "target.duration_s": 0.05,
+                     "safety.ramp_in_s": 0.01, "safety.ramp_out_s": 0.01, "output.report": False,
+                     "output.can_log": "none"})
+    spec = dataclasses.replace(busmod.resolve("rigsim", "default"), extra=(("rate_hz", 1000.0),))
+    run_test(cfg, bus_spec=spec, out_dir=tmp_path, base_dir=tmp_path, realtime_privileges=False)
+    assert margins == [round(share * 1e6)]
+
+
+def test_a_spin_share_above_90_percent_is_refused_with_its_key():
+    from pathlib import Path
+
+    from controller.config.testdef import load_test
+    from rths_common.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        load_test(Path(__file__).resolve().parents[2] / "tests" / "files" / "sine_1hz_10mm.toml",
+                  {"test.spin_share": 0.95})
+    assert err.value.key == "test.spin_share" and "0.9" in str(err.value)
