@@ -81,7 +81,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
                         "stall:at_s=S,duration_s=S (no command, no feedback read for that long); "
                         "late_feedback:fraction=0.3,max_cycles=2,seed=N (feedback 1..max_cycles cycles "
                         "late); jitter:max_s=S,fraction=0.1,seed=N (cycles start up to max_s late); "
-                        "late_feedback and jitter also take at_s, duration_s. at_s is test time")
+                        "throttle:stall_s=S,period_s=0.1 (a stall every period, as a VM under a host "
+                        "CPU quota); late_feedback, jitter and throttle also take at_s, duration_s. "
+                        "at_s is test time")
     p.set_defaults(func=run.cmd_run)
 
     p = sub.add_parser(

@@ -16,8 +16,12 @@ the resolved list is stored in the run folder's ``config.toml``. Keys carry thei
                    one and counts as "no new feedback", as in real time.
 ``jitter``         a cycle starts late by a uniform 0..``max_s`` (required) with probability
                    ``fraction`` (default 0.1); beyond one period it skips deadlines (a short stall).
+``throttle``       a stall of ``stall_s`` (required) every ``period_s`` (default 0.1 s), the first at
+                   ``at_s``: what a VM whose host caps its CPU time (a CFS bandwidth quota) does to
+                   the loop under load (docs/machine.md, "Stalls every 100 ms under load").
 
-``late_feedback`` and ``jitter`` take ``seed`` (default: ``[test] seed``), ``at_s`` (default 0) and
+``late_feedback``, ``jitter`` and ``throttle`` take ``at_s`` (default 0) and ``duration_s`` (default: to
+the end); ``late_feedback`` and ``jitter`` take ``seed`` (default: ``[test] seed``), ``at_s`` (default 0) and
 ``duration_s`` (default: to the end). Every fault acts on RUNNING cycles, ``at_s`` is test time (the
 record's time, RUNNING cycle × period). In lockstep the lateness is not waited for: it is what the
 timing telemetry and the safety checks see, and its skipped deadlines are what the rig integrates; in
@@ -33,7 +37,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from rths_common.errors import ConfigError
 
-KINDS = ("stall", "late_feedback", "jitter")
+KINDS = ("stall", "late_feedback", "jitter", "throttle")
 # key -> (type, required, default); "seed" None = the test's seed
 _KEYS: dict[str, dict[str, tuple[type, bool, Any]]] = {
     "stall": {"at_s": (float, True, None), "duration_s": (float, True, None)},
@@ -42,6 +46,8 @@ _KEYS: dict[str, dict[str, tuple[type, bool, Any]]] = {
                       "duration_s": (float, False, math.inf)},
     "jitter": {"max_s": (float, True, None), "fraction": (float, False, 0.1), "seed": (int, False, None),
                "at_s": (float, False, 0.0), "duration_s": (float, False, math.inf)},
+    "throttle": {"stall_s": (float, True, None), "period_s": (float, False, 0.1),
+                 "at_s": (float, False, 0.0), "duration_s": (float, False, math.inf)},
 }
 MAX_STALL_S = 10.0
 MAX_LATE_CYCLES = 50  # longer is a feedback outage, not late feedback (the safety timeout)
@@ -58,11 +64,16 @@ class CycleFault:
     max_cycles: int = 0
     max_s: float = 0.0
     seed: int | None = None
+    stall_s: float = 0.0
+    period_s: float = 0.0
 
     def describe(self) -> str:
         if self.kind == "stall":
             return f"stall of {self.duration_s * 1e3:g} ms at t = {self.at_s:g} s"
         span = "" if math.isinf(self.duration_s) else f" for {self.duration_s:g} s"
+        if self.kind == "throttle":
+            return (f"stall of {self.stall_s * 1e3:g} ms every {self.period_s * 1e3:g} ms from "
+                    f"t = {self.at_s:g} s{span}")
         what = (f"feedback 1-{self.max_cycles} cycles late" if self.kind == "late_feedback"
                 else f"cycles up to {self.max_s * 1e3:g} ms late")
         return f"{what} on {self.fraction:.0%} of cycles from t = {self.at_s:g} s{span}"
@@ -127,6 +138,10 @@ def _check(f: CycleFault, source: str) -> None:
         need(0 < f.duration_s <= MAX_STALL_S, "duration_s", f"in (0, {MAX_STALL_S:g}] s")
         return
     need(f.duration_s > 0, "duration_s", "> 0 s")
+    if f.kind == "throttle":
+        need(0 < f.period_s <= MAX_STALL_S, "period_s", f"in (0, {MAX_STALL_S:g}] s")
+        need(0 < f.stall_s < f.period_s, "stall_s", f"in (0, period_s = {f.period_s:g}) s")
+        return
     need(0 < f.fraction <= 1, "fraction", "in (0, 1]")
     need(f.seed is None or f.seed >= 0, "seed", ">= 0")
     if f.kind == "late_feedback":
@@ -181,6 +196,8 @@ class CycleInjector:
             if f.kind == "stall":
                 j = int(math.ceil(f.at_s / self.dt_s - 1e-9))
                 self._stalls[j] = self._stalls.get(j, 0.0) + f.duration_s
+        self._throttle = [(f, int(math.ceil(f.at_s / self.dt_s - 1e-9)),
+                           max(1, int(round(f.period_s / self.dt_s)))) for f in self.faults if f.kind == "throttle"]
         self._jitter = [(f, random.Random(seed if f.seed is None else f.seed))
                         for f in self.faults if f.kind == "jitter"]
         self._late = [(f, random.Random(seed if f.seed is None else f.seed))
@@ -204,6 +221,9 @@ class CycleInjector:
     def delay_s(self, j: int) -> float:
         """How late RUNNING cycle ``j`` starts (stall and jitter), 0 for most cycles."""
         delay = self._stalls.get(j, 0.0)
+        for f, j0, every in self._throttle:
+            if j >= j0 and (j - j0) % every == 0 and self._active(f, j):
+                delay += f.stall_s
         for f, rng in self._jitter:
             if self._active(f, j) and rng.random() < f.fraction:
                 delay += rng.uniform(0.0, f.max_s)

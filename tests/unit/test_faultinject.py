@@ -34,6 +34,9 @@ def test_parse_each_kind_with_defaults_and_units():
     ("jitter:fraction=0.1", "faults.jitter.max_s", ["needs max_s"]),
     ("jitter:max_s=0.001,seed=-2", "faults.jitter.seed", [">= 0"]),
     ("stall:at_s=1,duration_s", "faults.stall", ["expected key=value"]),
+    ("throttle:period_s=0.1", "faults.throttle.stall_s", ["needs stall_s"]),
+    ("throttle:stall_s=0.1", "faults.throttle.stall_s", ["in (0, period_s = 0.1) s"]),
+    ("throttle:stall_s=0.01,period_s=0", "faults.throttle.period_s", ["in (0, 10] s"]),
 ])
 def test_bad_faults_are_refused_naming_the_key(text, key, words):
     with pytest.raises(ConfigError) as err:
@@ -61,6 +64,16 @@ def test_stall_delays_the_cycle_at_its_test_time_only():
     delays = np.array([inj.delay_s(j) for j in range(1000)])
     assert np.flatnonzero(delays).tolist() == [13, 500]  # the first cycle at or after at_s
     assert delays[13] == 0.02 and delays[500] == 0.005
+
+
+def test_throttle_stalls_every_period_from_at_s_inside_its_window():
+    f = parse_cycle_fault("throttle:stall_s=0.008,period_s=0.1,at_s=0.25,duration_s=0.5")
+    assert (f.stall_s, f.period_s) == (0.008, 0.1) and faults_from_tables([f.as_table()]) == (f,)
+    inj = CycleInjector([f], DT)
+    delays = np.array([inj.delay_s(j) for j in range(2000)])
+    assert np.flatnonzero(delays).tolist() == [250, 350, 450, 550, 650]  # t in [0.25, 0.75) s
+    assert set(delays[delays > 0]) == {0.008}
+    assert "every 100 ms" in f.describe()
 
 
 def _stale_runs(fresh: np.ndarray) -> list[int]:
