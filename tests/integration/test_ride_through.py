@@ -121,6 +121,18 @@ def test_demo_case_stays_done_with_30_percent_late_feedback(law, reference_runs,
     assert tel["comp_updates"][running][-1] > 0.5 * running.sum() / 2
 
 
+@pytest.mark.parametrize("stall_ms", [4, 8])
+def test_demo_case_stays_done_on_a_machine_that_stops_every_100_ms(stall_ms, reference_runs, tmp_path):
+    """The pattern a VM under its host's CPU quota shows here under load (throttle: a stall every
+    100 ms, 55 of them in the record): DONE, and never-worse in issue 13's form (<= 0.1 x the
+    uncompensated J2). The single-stall bound is not asserted: 55 stalls are not one."""
+    ref = reference_runs("pid")
+    m = run_case(OSI, "pid", [f"throttle:stall_s={stall_ms / 1e3},at_s=1.0"], tmp_path / "run")
+    assert m["final_state"] == "DONE", (m.get("abort_reason"), m.get("abort_detail"))
+    assert m["ride_through"]["stalls_total"] == 55  # t = 1.0, 1.1, ... 6.4 s of the 6.5 s record
+    assert m["rths"]["J2_pct"] <= 0.1 * ref["none"]["rths"]["J2_pct"], m["rths"]["J2_pct"]
+
+
 def test_without_the_valve_hold_a_20_ms_stall_breaks_the_bound(reference_runs, tmp_path):
     """The rig's valve hold is what rides a stall through: holding the last command until the
     watchdog (valve_hold_s = 0) moves the piston on at the held velocity (0.23 m/s here)."""
