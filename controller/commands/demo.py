@@ -8,7 +8,7 @@ cases and what each does) and the headline J1..J9 of the three cases:
 
 * uncompensated;
 * OSI as published (Nguyen & Dorka): K from seed Eq. 3 with the identified lag, n_u 6, λ 0.98, the
-  plain RLS, no identification delay, no filter, and only the two safeguards without which it
+  plain RLS, no identification delay, no filter, and only the three safeguards without which it
   diverges on this rig (``hybrid_vrths_elcentro_osi_as_published.toml`` names them);
 * OSI with the identification delay — our variant (K 2, D 15, 96 Hz notch, all safeguards).
 

@@ -133,6 +133,21 @@ def test_demo_case_stays_done_on_a_machine_that_stops_every_100_ms(stall_ms, ref
     assert m["rths"]["J2_pct"] <= 0.1 * ref["none"]["rths"]["J2_pct"], m["rths"]["J2_pct"]
 
 
+@pytest.mark.slow
+def test_osi_as_published_survives_a_throttled_machine_through_its_health_monitor(tmp_path):
+    """The published case's third safeguard: on the whole record with a stall every 100 ms the
+    method without the health monitor diverges (tracking-limit abort 16 s in); with it, DONE."""
+    path = scenario_path("hybrid_vrths_elcentro_osi_as_published.toml")
+    cfg = load_test(path, {"output.report": False, "output.can_log": "none", "test.clock": "lockstep",
+                           **DEMO_SAFETY}, faults=["throttle:stall_s=0.008,at_s=1.0"])
+    spec = dataclasses.replace(busmod.resolve("rigsim", "default"),
+                               extra=(("rate_hz", 1000.0), ("watchdog_s", DEMO_RIG_WATCHDOG_S)))
+    _, m = run_test(cfg, bus_spec=spec, out_dir=None, base_dir=path.parent, realtime_privileges=False,
+                    run_dir=tmp_path / "run")
+    assert m["final_state"] == "DONE", (m.get("abort_reason"), m.get("abort_detail"))
+    assert m["rths"]["J2_pct"] < 0.6 * 32.1  # well below the uncompensated case (32.1 %, docs/osi.md)
+
+
 def test_without_the_valve_hold_a_20_ms_stall_breaks_the_bound(reference_runs, tmp_path):
     """The rig's valve hold is what rides a stall through: holding the last command until the
     watchdog (valve_hold_s = 0) moves the piston on at the held velocity (0.23 m/s here)."""

@@ -25,7 +25,7 @@ def test_the_demo_cases_differ_only_in_the_compensator():
     assert rest[0] == rest[1] == rest[2]
 
 
-def test_osi_as_published_is_the_seeds_method_with_two_named_safeguards():
+def test_osi_as_published_is_the_seeds_method_with_three_named_safeguards():
     published, ours = (cfg["compensation"]["params"] for cfg in _case_configs()[1:])
     d = OsiParams()
     # seed Eq. 3 with the 14.5 ms lag the sweep identifies, target paired at K, n_u 6, lambda 0.98,
@@ -35,11 +35,12 @@ def test_osi_as_published_is_the_seeds_method_with_two_named_safeguards():
     assert published["normalize"] is False
     assert published.get("velocity_notch_hz", d.velocity_notch_hz) == 0.0
     assert published.get("velocity_filter_hz", d.velocity_filter_hz) == 0.0
-    # gates, bounds and the health monitor off; the two kept safeguards at our values
+    # gates and bounds off; the three kept safeguards at our values (the health monitor acts only
+    # when the machine stalls: docs/osi.md)
     assert published["gate_vel_m_per_s"] == published["gate_disp_m"] == 0.0
     assert published["du_max_m"] >= 10.0 and published["du_vel_factor"] >= 1e6
-    assert published["health_ratio"] >= 1e6 and published["theta_max"] >= 1e300
     assert published["p0_ar_ratio"] == d.p0_ar_ratio and published["trace_max"] == d.trace_max
+    assert published["health_ratio"] == d.health_ratio and published["theta_max"] == d.theta_max
     # ours: the identification delay (K shorter than D)
     assert ours["k_lag"] < ours["id_delay"]
 
