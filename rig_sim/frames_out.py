@@ -18,6 +18,7 @@ import can
 if TYPE_CHECKING:
     from rig_sim.faults import FaultPlan
     from rig_sim.node_settings import NodeReport, NodeSettings
+    from rig_sim.session import RigSession
     from rig_sim.wire_time import BusLoadMeter, EmulatedWire
 from rig_sim.states import (
     F_COMMAND_E2E,
@@ -53,6 +54,7 @@ class FramesOut:
         s: NodeSettings
         faults: FaultPlan
         report: NodeReport
+        session: RigSession
         state: int
         first_fault: int
         fault_bits: set[int]
@@ -132,7 +134,7 @@ class FramesOut:
 
     def _status(self, now_ns: int) -> None:
         # lockstep: the 10 Hz status is counted in commands (rig time), see _command
-        if self._status_dirty or (not self._lockstep and now_ns >= self._next_status_ns):
+        if self._status_dirty or self.session.news or (not self._lockstep and now_ns >= self._next_status_ns):
             self._send_status()
 
     def _send_status(self) -> None:
@@ -145,6 +147,8 @@ class FramesOut:
         for code in self.fault_bits:
             values[FAULTS[code]] = 1
         self._emit(self.link.encode("RIG_Status", values), self._sched_ns())
+        self._emit(self.link.encode("RIG_Session", self.session.values()), self._sched_ns())
+        self.session.news = False
         self.report.status_sent += 1
         self._status_dirty = False
         if not self._lockstep:

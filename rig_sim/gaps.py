@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from rig_sim.states import ARMED, F_WATCHDOG, RUNNING
+from rths_common.link.session import TICK_MODULO
 
 _NS = 1_000_000_000
 
@@ -59,14 +60,15 @@ class GapHandling:
     def _tick_gap(self, tick: int) -> int:
         """Controller periods since the last valid command, from its ``cycle_count``.
 
-        One, unless the tick moved on by more (the controller missed deadlines); a repeated tick (idle
-        heartbeat) or one behind (modulo 2**32: a new session) is one period; in lockstep the gap is
-        clipped at ``max_catch_up_s`` (a bogus counter must not make the rig integrate for hours)."""
+        One, unless the tick moved on by more (the controller missed deadlines); a repeated tick or one
+        behind (modulo 2**16; only outside a session, rig_sim/session.py refuses them within one) is one
+        period; in lockstep the gap is clipped at ``max_catch_up_s`` (a bogus counter must not make the
+        rig integrate for hours)."""
         last, self._last_tick = self._last_tick, tick
         if last is None:
             return 1
-        gap = (tick - last) & 0xFFFFFFFF
-        if gap == 0 or gap >= 1 << 31:
+        gap = (tick - last) % TICK_MODULO
+        if gap == 0 or gap >= TICK_MODULO // 2:
             return 1
         if gap > self._max_gap and self._lockstep:
             self.report.catch_up_clipped += 1

@@ -17,14 +17,13 @@ What a real servo controller does, as seen from the CAN side:
   for that long while RUNNING -> valve to null, the rig stays RUNNING and takes the next command (a CAN
   analog output module's output timeout). A stalled controller then leaves the piston where it was,
   instead of moving it on at the held command's velocity; the watchdog FAULT comes later;
+* obeys only the session that armed it, with fresh ticks (:mod:`rig_sim.session`);
 * clocks: *realtime* integrates the physics against the wall clock (command held between frames);
-  *lockstep* advances one controller period per valid command, so a run is deterministic: the
-  command's ``cycle_count`` is the controller's clock tick, and a command whose tick is more than one
-  ahead of the previous one (the controller missed deadlines: a stall) advances that many periods,
-  with the valve hold and the watchdog acting inside the gap in rig time. A repeated or smaller tick
-  (idle heartbeats repeat theirs, a new session starts at 0) counts as one period. In lockstep every
-  rig-side timer (fault delays, status and hydraulics cadence, bus-load windows) runs on rig time; the
-  wall-clock ``lockstep_timeout_s`` is a second watchdog for a controller that vanished.
+  *lockstep* advances one controller period per valid command, so a run is deterministic: a command
+  whose ``cycle_count`` tick is more than one ahead of the previous one (a controller stall) advances
+  that many periods, with the valve hold and the watchdog acting inside the gap in rig time. In
+  lockstep every rig-side timer (fault delays, status and hydraulics cadence, bus-load windows) runs on
+  rig time; the wall-clock ``lockstep_timeout_s`` is a second watchdog for a controller that vanished.
 
 The plant is any object with ``reset()``, ``advance(valve_v, duration_s)``, ``sample()``,
 ``set_supply_pressure_pa(p)`` and ``dt_s`` (internal step) (see :mod:`rig_sim.plant`).
@@ -45,6 +44,7 @@ from rig_sim.faults import FaultPlan
 from rig_sim.frames_out import FramesOut
 from rig_sim.gaps import GapHandling
 from rig_sim.node_settings import NodeReport, NodeSettings
+from rig_sim.session import RigSession
 from rig_sim.states import (  # noqa: F401
     ARMED,
     F_COMMAND_E2E,
@@ -105,8 +105,7 @@ class RigNode(GapHandling, FramesOut):
         self.faults = faults or FaultPlan()
         self._now_ns = clock_ns
         self._lockstep = settings.clock == "lockstep"
-        # Frame timestamps (python-can: epoch seconds, set by the transport on receipt or send) are
-        # mapped onto the wall clock only when that clock is the real one (tests inject a fake one).
+        # frame timestamps (epoch s) map onto the wall clock only if it is the real one (not a test's)
         self._stamps = clock_ns is time.perf_counter_ns
         self._epoch_minus_wall_ns = time.time_ns() - time.perf_counter_ns()
         self._last_arrival_ns = 0
@@ -132,6 +131,7 @@ class RigNode(GapHandling, FramesOut):
         self._hold_ns = int(round(settings.valve_hold_s * _NS))
         self._watchdog_ns = int(round(settings.watchdog_timeout_s * _NS))
         self._max_gap = max(1, int(settings.max_catch_up_s / settings.period_s))
+        self.session = RigSession(link, self._max_gap)  # who may drive the rig (rig_sim/session.py)
         self._next_status_ns = 0
         self._next_hyd_ns = 0
         self._status_dirty = True
@@ -199,12 +199,11 @@ class RigNode(GapHandling, FramesOut):
     def _arrival_ns(self, frame: can.Message, now_ns: int) -> int:
         """When ``frame`` reached the rig, on the wall clock (real time).
 
-        A rig process that was descheduled for a few ms finds several commands queued. A real rig
-        would have applied each when it arrived, so the physics is integrated up to each command's
-        arrival (its transport timestamp) and not up to the moment this process woke up: a stall of
-        the simulator is not a stall of the simulated hydraulics. The answers still leave late, as
-        they would from a late node. Without a usable timestamp (none, in the future, older than
-        ``max_catch_up_s``, or before the previous frame's) the frame counts as arriving now.
+        A descheduled rig process finds several commands queued; a real rig would have applied each
+        when it arrived, so the physics is integrated up to each command's transport timestamp (a stall
+        of the simulator is not one of the hydraulics; the answers still leave late). Without a usable
+        timestamp (none, in the future, older than ``max_catch_up_s``, or before the previous one's)
+        the frame counts as arriving now.
         """
         if not self._stamps or not frame.timestamp:
             return now_ns
@@ -254,9 +253,8 @@ class RigNode(GapHandling, FramesOut):
     def _silent_hydraulics_due_ns(self) -> int | None:
         """Real time, rig not OFF: when the next RIG_Hydraulics is due on the rig's own clock.
 
-        While commands come, hydraulics are counted in commands (every ``hydraulics_every``); once
-        the controller has been silent for a hydraulics period (it died, stalled, or the rig faulted
-        and it stopped), they go on every period, so the valve's way to null stays on the wire."""
+        While commands come, hydraulics are counted in commands; once the controller has been silent for
+        a hydraulics period they go on every period, so the valve's way to null stays on the wire."""
         if self._lockstep or self.state == OFF:
             return None
         last_cmd = self._last_cmd_ns if self._last_cmd_ns is not None else self._t0_ns
@@ -281,12 +279,10 @@ class RigNode(GapHandling, FramesOut):
         self._limits()
 
     def _advance_realtime(self, now_ns: int, hold_verdict: bool | None = None) -> None:
-        """Integrate up to the wall clock ``now_ns`` (command held between frames).
-
-        Valve hold: the integration stops at the hold instant until it is known whether the silence
-        was the controller's (the next command's tick jumped: it missed deadlines) or only a late
-        delivery (consecutive ticks: a loaded bus or hub, or this process itself descheduled, both of
-        which a real rig on a real bus does not have); ``hold_verdict`` is that answer. No command
+        """Integrate up to the wall clock ``now_ns`` (command held between frames). Valve hold: the
+        integration stops at the hold instant until it is known whether the silence
+        was the controller's (the next command's tick jumped) or only a late delivery (consecutive
+        ticks: a loaded hub, or this process descheduled); ``hold_verdict`` is that answer. No command
         by the time the plant is next observed (the silent-hydraulics period) counts as a stall.
         Nobody sees the plant in between, so deciding late changes no frame already sent."""
         dt_int = self.plant.dt_s
@@ -343,6 +339,8 @@ class RigNode(GapHandling, FramesOut):
 
     # ------------------------------------------------------------------ frames in
     def _handle(self, frame: can.Message, now_ns: int) -> None:
+        if not self.session.admit(frame, self.state):  # another session's, a replay, a stale tick
+            return
         rx = self.link.classify(frame, now_ns)
         if rx.name == "RTHS_Command":
             if rx.kind in BAD_COMMAND_CLASSES:
@@ -354,7 +352,7 @@ class RigNode(GapHandling, FramesOut):
                 self._cmd_error_bucket = max(0.0, self._cmd_error_bucket - 0.1)
                 self._command(rx.values, rx.counter, now_ns)
         elif rx.name == "RTHS_Control" and rx.usable:
-            self._control(int(rx.values["control_request"]), now_ns)
+            self._control(rx.values, now_ns)
 
     def _command(self, values: dict[str, float], counter: int, now_ns: int) -> None:
         gap = self._tick_gap(int(values["cycle_count"]))
@@ -378,7 +376,8 @@ class RigNode(GapHandling, FramesOut):
         active = int(values["command_mode"]) == MODE_ACTIVE
         self.valve_v = float(values["valve_cmd_v"]) if active and self.state == RUNNING else 0.0
 
-    def _control(self, request: int, now_ns: int) -> None:
+    def _control(self, values: dict[str, float], now_ns: int) -> None:
+        request = int(values["control_request"])
         if request == REQ_RESET:
             if self.state == FAULT:
                 self.first_fault = 0
@@ -389,6 +388,7 @@ class RigNode(GapHandling, FramesOut):
             return  # re-arm only after an explicit reset
         elif request == REQ_ARM and self.state == OFF:
             self._last_cmd_ns = now_ns  # the watchdog starts counting at ARM
+            self.session.bind(int(values["session_id"]))
             self._set_state(ARMED, "arm")
         elif request == REQ_RUN and self.state == ARMED:
             self._set_state(RUNNING, "run")
@@ -428,6 +428,8 @@ class RigNode(GapHandling, FramesOut):
             log.info("rig %s -> %s (%s)", STATE_NAMES[self.state], STATE_NAMES[state], why)
             self.state = state
             self._status_dirty = True
+            if state == OFF:
+                self.session.release()
             self.valve_v = 0.0  # every transition starts from null; RUNNING takes the next command
 
     def _fill_report(self, now_ns: int) -> None:
@@ -444,3 +446,4 @@ class RigNode(GapHandling, FramesOut):
         r.spool_norm = float(smp.spool_norm)
         r.faults_injected = {k: v for k, v in self.faults.injected.items() if v}
         r.link = self.link.stats.as_dict()
+        r.session_refusals = dict(self.session.refusals)

@@ -100,4 +100,5 @@ class NodeReport:
     tick_gaps: int = 0
     max_tick_gap: int = 0
     link: dict[str, Any] = field(default_factory=dict)
+    session_refusals: dict[str, int] = field(default_factory=dict)  # frames refused per reason
     transitions: list[tuple[float, str, str]] = field(default_factory=list)

@@ -66,7 +66,7 @@ def stages(n: int) -> dict[str, callable]:
         law = DisplacementLaw(from_mapping(ControlConfig, {"law": law_name}), dt)
         out[f"control: {law_name}"] = (lambda lw: (lambda i: lw.step(target[i], measured[i])))(law)
     out["encode (RTHS_Command + E2E)"] = lambda i: ctrl.encode(
-        "RTHS_Command", {"command_mode": 1, "valve_cmd_v": 1.0, "cycle_count": i})
+        "RTHS_Command", {"command_mode": 1, "valve_cmd_v": 1.0, "cycle_count": i % 65536, "session_id": 0})
     tmp = Path(tempfile.mkdtemp(prefix="bench_stages_"))
     extra = [f"x{k}" for k in range(18)]  # a typical run: 6 law + 12 compensator diagnostics
     run = RunFolder(tmp, extra, 1000)

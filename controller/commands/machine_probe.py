@@ -30,6 +30,7 @@ from controller.reports.numbers import percentiles
 from controller.runtime.timing import DeadlineClock
 from rths_common import jit
 from rths_common.errors import ConfigError
+from rths_common.link.session import TICK_MODULO
 from rths_common.realtime import enter_realtime, leave_realtime, not_requested
 
 __all__ = ["run_probe", "machine_check", "MachineCheck", "DEFAULT_PROBE_S"]
@@ -122,7 +123,7 @@ def run_probe(cfg, base_dir: Path | None = None, *, duration_s: float = DEFAULT_
                              target_m=target, command_m=command, valve_v=valve, late=late > late_ns,
                              tracking=True, rig_fault=None)
                 msg = link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": max(-10.0, min(10.0, valve)),
-                                                   "cycle_count": k & 0xFFFFFFFF})
+                                                   "cycle_count": k % TICK_MODULO, "session_id": 0})
                 run.frame(t_s, msg, rx=False)
                 source.feedback(j, x_m, f_n)
                 ld, cd = law.diagnostics(), comp.diagnostics()

@@ -17,6 +17,7 @@ from controller.reports.numbers import percentiles
 from controller.runtime.timing import DeadlineClock
 from rths_common.errors import LinkTimeoutError
 from rths_common.link.codec import COUNTER_MODULO, Link
+from rths_common.link.session import TICK_MODULO
 
 
 @dataclass
@@ -44,13 +45,18 @@ def wait_for_rig(bus: can.BusABC, link: Link, timeout_s: float) -> None:
     """Probe every 20 ms until the rig answers, so that start-up order does not count as loss."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        bus.send(link.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": 0}))
+        bus.send(link.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": 0,
+                                                 "session_id": 0}))
         end = time.monotonic() + 0.02
         while time.monotonic() < end:
             frame = bus.recv(timeout=max(0.0, end - time.monotonic()))
             if frame is None:
                 continue
             rx = link.classify(frame, time.perf_counter_ns())
+            if rx.name == "RIG_Session" and rx.usable and int(rx.values["session_id"]) != 0:
+                owner = int(rx.values["session_id"])  # the rig answers no heartbeat while it is owned
+                raise LinkTimeoutError(f"rig owned by session 0x{owner:04x}: a test is running on it; "
+                                       "ping it when that test has ended")
             if rx.name == "RIG_Feedback" and rx.usable:
                 _drain(bus, link, 0.05)
                 link.reset_stats()  # count from a clean slate: probes are not part of the result
@@ -110,7 +116,8 @@ def ping(bus: can.BusABC, link: Link, count: int, rate_hz: float, *, settle_s: f
     for k in range(count):
         if stop is not None and stop.is_set():
             break
-        msg = link.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": k})
+        msg = link.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": k % TICK_MODULO,
+                                              "session_id": 0})
         counter = msg.data[1] & 0x0F
         now = time.perf_counter_ns()
         bus.send(msg)

@@ -33,6 +33,7 @@ from controller.runtime import safety as sf
 from controller.runtime.faultinject import CycleInjector, faults_from_tables
 from controller.runtime.loop_idle import IdlePhases
 from controller.runtime.rig_values import FAULT_NAMES, RIG_FAULT, RIG_STATE_NAMES
+from controller.runtime.session import ControllerSession
 from controller.runtime.telemetry import RunFolder
 from controller.runtime.timing import DeadlineClock
 from rths_common.link import codec
@@ -133,7 +134,9 @@ class ControlLoop(IdlePhases):
         self._comp_values = _values_getter(self._comp_keys)
         # the frames of every cycle, without a dict on the way (same frames, classes and counters)
         self._read_feedback = link.reader("RIG_Feedback", ("disp_m", "force_n", "command_counter_echo"))
-        self._encode_command = link.encoder("RTHS_Command", ("command_mode", "valve_cmd_v", "cycle_count"))
+        self._encode_command = link.encoder("RTHS_Command", ("command_mode", "valve_cmd_v", "cycle_count",
+                                                             "session_id"))
+        self.session = ControllerSession(link.db)  # nonce, the rig's RIG_Session, ticks (runtime/session.py)
         # the measurement as last received
         self.fb_disp_m = math.nan
         self.fb_force_n = math.nan
@@ -215,6 +218,8 @@ class ControlLoop(IdlePhases):
             self.rig_status_ns = now
         elif rx.name == "RIG_Hydraulics" and rx.usable:
             self.hydraulics = rx.values
+        elif rx.name == "RIG_Session" and rx.usable:
+            self.session.note(rx.values)
 
     def _drain(self) -> None:
         recv = self.bus.recv
@@ -278,8 +283,9 @@ class ControlLoop(IdlePhases):
     def _cycle_io(self, valve_v: float, active: bool, echo_timeout_s: float | None = None) -> None:
         """Send this cycle's command; in lockstep also wait for its reply (``echo_timeout_s``, default
         ``feedback_timeout_s * 200`` of wall time: a lockstep rig may be slow)."""
+        session = self.session
         self._put(self._encode_command(1 if active else 0, max(-10.0, min(10.0, valve_v)),
-                                       (self.cycle + self._missed_ticks) & 0xFFFFFFFF), True)
+                                       session.tick(self.cycle + self._missed_ticks), session.tag), True)
         if self.lockstep:
             self.fb_new = False
             self._wait_echo(self.cfg.safety.feedback_timeout_s * 200 if echo_timeout_s is None

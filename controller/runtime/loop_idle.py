@@ -32,6 +32,7 @@ from rths_common.link import codec
 if TYPE_CHECKING:
     from controller.config.testdef import TestConfig
     from controller.control.law import DisplacementLaw
+    from controller.runtime.session import ControllerSession
 
 log = logging.getLogger("controller.runtime.loop")  # the loop's log: quiet_runs and users filter it
 
@@ -61,6 +62,7 @@ class IdlePhases:
         rig_first_fault: int
         rig_status_ns: int | None
         hydraulics: dict[str, float]
+        session: ControllerSession
 
         def _send(self, name: str, values: dict[str, Any]) -> None: ...
         def _drain(self) -> None: ...
@@ -105,7 +107,7 @@ class IdlePhases:
                                   f"rig did not {what} within {timeout_s:g} s (rig state "
                                   f"{RIG_STATE_NAMES.get(self.rig_state, self.rig_state)})")
             if request is not None and time.monotonic() - last_req > 0.05:
-                self._send("RTHS_Control", {"control_request": request})
+                self._send("RTHS_Control", self.session.control(request))
                 last_req = time.monotonic()
             if not self.lockstep:
                 self._drain()
@@ -118,16 +120,24 @@ class IdlePhases:
                                   f"while {what}; reset the rig first (rths run --reset-rig)")
         return None
 
+    def _answered(self) -> bool:
+        """The rig's status and session are known, and it answers (or belongs to another session)."""
+        return self.rig_status_ns is not None and self.session.seen and (
+            self.fb_ns is not None or self.session.owned_by_other)
+
     def _connect_and_arm(self) -> sf.Verdict | None:
         t = self.cfg.safety.arm_timeout_s
-        v = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None, t,
-                              None, "answer (no RIG_Feedback/RIG_Status)")
+        v = self._idle_cycles(self._answered, t, None, "answer (no RIG_Feedback/RIG_Status/RIG_Session)")
         if v is not None:
             return v
         if self.rig_state == RIG_FAULT and self.reset_rig:
-            v = self._idle_cycles(lambda: self.rig_state == RIG_OFF, t, REQ_RESET, "reset its fault")
+            v = self._idle_cycles(lambda: self.rig_state == RIG_OFF and not self.session.owned_by_other, t,
+                                  REQ_RESET, "reset its fault")
             if v is not None:
                 return v
+        refused = self.session.check_before_arm(RIG_STATE_NAMES.get(self.rig_state, str(self.rig_state)))
+        if refused is not None and self.rig_state != RIG_FAULT:  # FAULT: the reset advice below
+            return sf.Verdict(sf.STOP, *refused)
         if self.rig_state == RIG_RUNNING:  # left running by someone else: bring it to ARMED first
             v = self._idle_cycles(lambda: self.rig_state == RIG_ARMED, t, REQ_HOLD, "hold")
             if v is not None:
@@ -170,7 +180,7 @@ class IdlePhases:
         clock.start()
         for i in range(20):
             if i % 5 == 0:
-                self._send("RTHS_Control", {"control_request": request})
+                self._send("RTHS_Control", self.session.control(request))
             if not self.lockstep:
                 self._drain()
             try:

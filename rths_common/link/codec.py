@@ -49,14 +49,15 @@ COUNTER_MODULO = 16
 
 # The protocol this program speaks: message name -> signals it must define.
 REQUIRED = {
-    "RTHS_Control": ("control_request",),
-    "RTHS_Command": ("command_mode", "valve_cmd_v", "cycle_count"),
+    "RTHS_Control": ("control_request", "session_id", "protocol_version", "challenge_echo"),
+    "RTHS_Command": ("command_mode", "valve_cmd_v", "cycle_count", "session_id"),
     "RIG_Feedback": ("command_counter_echo", "disp_m", "force_n"),
     "RIG_Status": ("rig_state", "first_fault", "rx_error_count", "rig_time_s"),
     "RIG_Hydraulics": ("p_a_pa", "p_b_pa", "supply_pa", "valve_current_a"),
+    "RIG_Session": ("session_id", "protocol_version", "challenge", "last_refusal"),
 }
 SENDER = {"RTHS_Control": "RTHS", "RTHS_Command": "RTHS", "RIG_Feedback": "RIG", "RIG_Status": "RIG",
-          "RIG_Hydraulics": "RIG"}
+          "RIG_Hydraulics": "RIG", "RIG_Session": "RIG"}
 
 
 def default_dbc_path() -> Path:
@@ -430,6 +431,34 @@ class Link:
             return values if kind is VALID or kind is COUNTER_JUMP else kind
 
         return read
+
+    def peek(self, frame: can.Message) -> tuple[str, dict[str, float]] | None:
+        """Name and values of an intact frame that another node sent (right ID, length and CRC, values
+        in range), without counting it or touching the sequence state; ``None`` for any other frame.
+
+        The rig's session gate (:mod:`rig_sim.session`) looks at a command before :meth:`classify`
+        does, so that a frame it refuses leaves no trace in the alive-counter state of the session's
+        own stream; what it passes on is then classified (and counted) as usual."""
+        try:
+            if frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id or frame.is_fd:
+                return None
+            info = self._by_id.get(frame.arbitration_id)
+            data = frame.data
+            if info is None or info.own or len(data) != info.length or frame.dlc != info.length:
+                return None
+            comp = info.compiled
+            if comp is not None:
+                values = comp.decode(data) if comp.crc_ok(data) else None
+            elif check_profile2_crc(bytes(data), info.data_id):
+                values = info.msg.decode(bytes(data), decode_choices=False, scaling=True)
+                if any(not lo <= values[n] <= hi or (ch is not None and int(values[n]) not in ch)
+                       for n, lo, hi, ch in info.ranges):
+                    values = None
+            else:
+                values = None
+        except Exception:  # noqa: BLE001 - classify() decides (and counts) what raises
+            return None
+        return None if values is None else (info.name, values)
 
     # ---------------------------------------------------------------- freshness
     def age_s(self, name: str, now_ns: int) -> float:

@@ -23,11 +23,14 @@ from rig_sim import node as rn
 from rig_sim.config import default_rig_config
 from rig_sim.faults import FaultPlan, parse_fault
 from rig_sim.node import NodeSettings, RigNode
+from controller.runtime.session import ControllerSession
 from rig_sim.plant import PlantSample, build_plant
 from rths_common.errors import ConfigError
 from rths_common.link import codec
 from rths_common.link.codec import Link
+from rths_common.link.session import TICK_MODULO
 from rths_common.link.wire import frame_bits
+from tests.kits.wire_session import Peer, note_rig_session
 
 MS = 1_000_000
 CFG = default_rig_config()
@@ -106,15 +109,19 @@ class Harness:
         self.node = RigNode(self.bus, Link("RIG"), self.plant, NodeSettings(**s),
                             FaultPlan([parse_fault(f) for f in faults], seed=seed), clock_ns=self.clock)
         self.node.start()
+        self.node.poll(0.0)  # the first status and RIG_Session (the challenge the ARM must echo)
+        self.session = ControllerSession(self.ctrl.db)
         self.k = 0
 
     def control(self, request: int) -> None:
-        self.bus.inbox.append(self.ctrl.encode("RTHS_Control", {"control_request": request}))
+        note_rig_session(self.session, self.ctrl, (m for _, m in self.bus.sent))
+        self.bus.inbox.append(self.ctrl.encode("RTHS_Control", self.session.control(request)))
         self.node.poll(0.0)
 
     def command(self, volts: float = 0.0, active: bool = True) -> None:
-        self.bus.inbox.append(self.ctrl.encode("RTHS_Command", {"command_mode": int(active),
-                                                                "valve_cmd_v": volts, "cycle_count": self.k}))
+        self.bus.inbox.append(self.ctrl.encode("RTHS_Command", {
+            "command_mode": int(active), "valve_cmd_v": volts, "cycle_count": self.k % TICK_MODULO,
+            "session_id": self.session.tag}))
         self.k += 1
         self.node.poll(0.0)
 
@@ -135,6 +142,7 @@ class Harness:
             rx = self.ctrl.classify(msg, t)
             if name is None or rx.name == name:
                 out.append((t, rx))
+        note_rig_session(self.session, self.ctrl, (m for _, m in self.bus.sent))
         self.bus.sent.clear()
         return out
 
@@ -250,7 +258,8 @@ def test_a_burst_of_corrupted_commands_faults_but_isolated_ones_do_not():
     h.control(rn.REQ_RUN)
 
     def bad_command():
-        msg = h.ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 1.0, "cycle_count": 0})
+        msg = h.ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 1.0, "cycle_count": 0,
+                                             "session_id": h.session.tag})
         data = bytearray(msg.data)
         data[4] ^= 0x10
         h.bus.inbox.append(can.Message(arbitration_id=msg.arbitration_id, data=bytes(data),
@@ -352,8 +361,8 @@ def test_bus_load_at_1_khz_and_500_kbit():
     h = Harness(wire_bitrate=500_000)
     h.stream(3.2)
     h.node.shutdown()
-    # per second: 1000 commands + 1000 feedback + 100 hydraulics + 10 status, 135 bit each
-    expected = (2000 + 100 + 10) * 135 / 500e3
+    # per second: 1000 commands + 1000 feedback + 100 hydraulics + 10 status + 10 session, 135 bit each
+    expected = (2000 + 100 + 10 + 10) * 135 / 500e3
     # +-2 frames per window (status on change at ARM, and window-edge alignment of the 10 Hz timers)
     assert h.node.report.bus_load_peak_1s == pytest.approx(expected, abs=2 * 135 / 500e3)
 
@@ -364,7 +373,8 @@ def test_lockstep_timers_run_on_rig_time():
     h.received()
     echoes = []
     for k in range(30):
-        msg = h.ctrl.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": k})
+        msg = h.ctrl.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": k,
+                                             "session_id": 0})
         h.bus.inbox.append(msg)
         h.node.poll(0.0)
         fb = h.received("RIG_Feedback")
@@ -397,14 +407,17 @@ def test_settings_are_validated_with_the_key_named(kw):
 def _rigsim(faults=(), seed=0, n=1000, volts=None):
     """Drive the in-process rig for n commands at 1 kHz; return the controller Link and the frames."""
     bus = can.Bus(interface="rigsim", channel="default", seed=seed, faults=list(faults))
-    link = Link("RTHS")
+    peer = Peer()
+    link = peer.link
     frames = []  # (command index when received, Received, payload)
     try:
+        bus.node.poll(0.0)  # the rig's first RIG_Session (the challenge), without a command (rig time 0)
+        peer.see(iter(lambda: bus.recv(timeout=0.01), None))
         for req in (rn.REQ_ARM, rn.REQ_RUN):
-            bus.send(link.encode("RTHS_Control", {"control_request": req}))
+            bus.send(peer.control(req))
         for k in range(n):
             v = volts(k) if volts else 0.0
-            bus.send(link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": v, "cycle_count": k}))
+            bus.send(peer.command(v))
             while (msg := bus.recv(timeout=0.01)) is not None:
                 frames.append((k, link.classify(msg, k * MS), bytes(msg.data)))
     finally:
@@ -518,7 +531,8 @@ def test_lockstep_is_bit_reproducible_for_a_seed():
     def payloads(seed):
         _, frames, _ = _rigsim(["noisy_sensor:at=0.2,duration=0.1", "corrupt:rate=0.01"], seed=seed,
                                n=600, volts=_sine)
-        return [p for _, rx, p in frames]
+        # RIG_Session's challenge is random on purpose: a run's log must not arm the next run
+        return [p for _, rx, p in frames if rx.name != "RIG_Session"]
 
     a, b, c = payloads(9), payloads(9), payloads(10)
     assert a == b
@@ -550,7 +564,8 @@ def test_realtime_physics_follows_command_arrival_not_the_rigs_wake_up():
     while time.time() < t0 + 0.06:
         pass
     for i, (volts, at_s) in enumerate(((2.0, 0.03), (-3.0, 0.02 + 0.03))):
-        msg = ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": volts, "cycle_count": i})
+        msg = ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": volts, "cycle_count": i,
+                                           "session_id": 0})  # no owner: the node was put in RUNNING
         msg.timestamp = t0 + at_s
         bus.inbox.append(msg)
     node.poll(0.0)

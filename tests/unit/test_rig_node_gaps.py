@@ -37,30 +37,42 @@ def _lockstep(**settings):
     return h, plant
 
 
-def _send(h, tick: int, volts: float = 2.0) -> None:
-    h.bus.inbox.append(h.ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": volts,
-                                                      "cycle_count": tick}))
+def _send(h, tick: int, volts: float = 2.0, session: int | None = None) -> None:
+    h.bus.inbox.append(h.ctrl.encode("RTHS_Command", {
+        "command_mode": 1, "valve_cmd_v": volts, "cycle_count": tick % 65536,
+        "session_id": h.session.tag if session is None else session}))
     h.node.poll(0.0)
 
 
-def test_lockstep_advances_by_the_tick_difference_and_repeats_count_once():
+def test_lockstep_advances_by_the_tick_difference_and_stale_ticks_are_refused():
     h, plant = _lockstep()
-    for tick in (0, 1, 2, 2, 2, 3):   # a repeated tick (idle heartbeat) is one period
+    for tick in (65534, 65535, 0, 1):   # one period per command, across the 16-bit wrap
         _send(h, tick)
-    assert h.node._rig_ns == 6 * MS
-    _send(h, 23)                        # the controller missed 19 deadlines: 20 periods
-    assert h.node._rig_ns == 26 * MS
+    assert h.node._rig_ns == 4 * MS
+    _send(h, 21)                        # the controller missed 19 deadlines: 20 periods
+    assert h.node._rig_ns == 24 * MS
     assert h.node.report.tick_gaps == 1 and h.node.report.max_tick_gap == 20
-    _send(h, 0)                         # a new session starts at 0 (behind, mod 2**32): one period
-    _send(h, 0xFFFFFFFF)                # far ahead would be 2**32 - 1 periods: behind instead, one
-    assert h.node._rig_ns == 28 * MS
-    assert h.node.state == rn.RUNNING
+    for tick in (21, 20, 65535):        # a repeat, one behind, far behind: replays, refused
+        _send(h, tick)
+    assert h.node._rig_ns == 24 * MS and h.node.report.commands_valid == 5
+    assert h.node.session.refusals["stale_tick"] == 3
+    _send(h, 22)                        # the session's own next tick is taken
+    assert h.node._rig_ns == 25 * MS and h.node.state == rn.RUNNING
 
 
-def test_lockstep_gap_is_clipped_at_max_catch_up():
+def test_lockstep_jump_beyond_the_stall_bound_is_refused_within_a_session():
     h, _ = _lockstep()
     _send(h, 0)
-    _send(h, 10_000)                    # 10 s at 1 kHz: clipped at max_catch_up_s (0.2 s)
+    _send(h, 202)                       # 202 periods: beyond max_catch_up_s (0.2 s = 200 periods)
+    assert h.node._rig_ns == 1 * MS and h.node.session.refusals["tick_jump"] == 1
+    _send(h, 200)                       # 200: a stall the rig rides through
+    assert h.node._rig_ns == 201 * MS and h.node.report.catch_up_clipped == 0
+
+
+def test_lockstep_gap_is_clipped_at_max_catch_up_outside_a_session():
+    h = Harness(plant=TimedPlant(), clock="lockstep")  # OFF: null heartbeats of session 0
+    _send(h, 0, 0.0, session=0)
+    _send(h, 10_000, 0.0, session=0)    # 10 s at 1 kHz: clipped at max_catch_up_s (0.2 s)
     assert h.node._rig_ns == (1 + 200) * MS
     assert h.node.report.catch_up_clipped == 1
 
