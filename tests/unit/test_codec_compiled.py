@@ -250,12 +250,15 @@ def test_irregular_inputs_give_what_cantools_gives():
 def test_refused_values_raise_cantools_errors_naming_signal_value_and_range():
     link = Link("RTHS", DB)
     with pytest.raises(cantools.database.EncodeError) as err:
-        link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 10.5, "cycle_count": 0})
+        link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 10.5, "cycle_count": 0,
+                                     "session_id": 0})
     assert "valve_cmd_v = 10.5" in str(err.value) and "[-10, 10]" in str(err.value)
     with pytest.raises(ValueError, match=r"valve_cmd_v = nan"):
-        link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": math.nan, "cycle_count": 0})
+        link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": math.nan, "cycle_count": 0,
+                                     "session_id": 0})
     with pytest.raises(cantools.database.EncodeError, match=r"e2e_counter = 16 .*\[0, 15\]"):
-        link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 0.0, "cycle_count": 0}, counter=16)
+        link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 0.0, "cycle_count": 0,
+                                     "session_id": 0}, counter=16)
     # inside the DBC range [-40, 40] but beyond the 7 signed bits: raw (35 + 3) / 0.5 = 76 > 63
     with pytest.raises(OverflowError, match=r"odd_a = 35.0 is raw 76, .*\[-64, 63\]"):
         LINK_ODD.encode("ODD_Scaled", {"odd_a": 35.0, "odd_b": 0, "odd_c": 0.0, "odd_d": 2})

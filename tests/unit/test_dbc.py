@@ -125,7 +125,8 @@ def test_every_message_round_trips(db, where):
 def test_out_of_range_value_refused_on_encode(db):
     link = Link("RTHS", db)
     with pytest.raises(cantools.database.EncodeError):
-        link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 10.5, "cycle_count": 0})
+        link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 10.5, "cycle_count": 0,
+                                     "session_id": 0})
 
 
 def test_readme_protocol_table_matches_dbc(db):

@@ -12,15 +12,17 @@ from rths_common.errors import DbcError
 from rths_common.link import codec
 from rths_common.link.codec import Link, load_database
 
-RIG_FRAMES = ("RIG_Feedback", "RIG_Status", "RIG_Hydraulics")
+RIG_FRAMES = ("RIG_Feedback", "RIG_Status", "RIG_Hydraulics", "RIG_Session")
 VALUES = {
     "RIG_Feedback": {"command_counter_echo": 3, "disp_m": 0.0123, "force_n": -1234.5},
     "RIG_Status": {"rig_state": 2, "first_fault": 0, "fault_watchdog": 0, "fault_stroke": 0,
                    "fault_force": 0, "fault_supply": 0, "fault_command_e2e": 0, "fault_sensor": 0,
                    "fault_stop_request": 0, "fault_internal": 0, "rx_error_count": 5, "rig_time_s": 12.5},
     "RIG_Hydraulics": {"p_a_pa": 10.5e6, "p_b_pa": 10.4e6, "supply_pa": 21e6, "valve_current_a": 1e-3},
-    "RTHS_Command": {"command_mode": 1, "valve_cmd_v": -2.5, "cycle_count": 99},
-    "RTHS_Control": {"control_request": 1},
+    "RIG_Session": {"session_id": 0x1234, "protocol_version": 0xBEEF, "challenge": 7, "last_refusal": 2},
+    "RTHS_Command": {"command_mode": 1, "valve_cmd_v": -2.5, "cycle_count": 99, "session_id": 0x1234},
+    "RTHS_Control": {"control_request": 1, "session_id": 0x1234, "protocol_version": 0xBEEF,
+                     "challenge_echo": 7},
 }
 
 
@@ -99,7 +101,7 @@ def test_out_of_range_value_detected(db):
     ctrl, rig = _pair(db)
     msg = db.get_message_by_name("RTHS_Command")
     data = bytearray(msg.encode({"e2e_crc": 0, "e2e_counter": 0, "command_mode": 1, "valve_cmd_v": 0,
-                                 "cycle_count": 0}))
+                                 "cycle_count": 0, "session_id": 0}))
     data[2], data[3] = 0x00, 0x80  # valve_cmd_v raw = -32768
     data = apply_profile2_crc(bytes(data), 17)
     got = rig.classify(can.Message(arbitration_id=0x110, data=bytes(data), is_extended_id=False), 0)

@@ -111,19 +111,20 @@ def test_the_command_goes_out_as_the_general_encoder_sends_it(tmp_path, clock):
     sent = []
     for k, (valve, active) in enumerate([(0.0, False), (3.3, True), (-12.0, True), (10.0, True),
                                          (-1e-9, False), (9.99999, True)] * 4):
-        fast.cycle = general.cycle = k * 400_000_000  # the clock tick wraps at 32 bits
+        fast.cycle = general.cycle = k * 400_000_000  # the clock tick wraps at 16 bits
         fast._missed_ticks = general._missed_ticks = k
         clock[0] += 1_000_000
         fast._cycle_io(valve, active)
         general._send("RTHS_Command", {"command_mode": 1 if active else 0,
                                        "valve_cmd_v": max(-10.0, min(10.0, valve)),
-                                       "cycle_count": (general.cycle + general._missed_ticks) & 0xFFFFFFFF})
+                                       "cycle_count": (general.cycle + general._missed_ticks) % 65536,
+                                       "session_id": 0})
         sent.append(heard.recv(timeout=1.0))
         assert fast._cmd_counter == general._cmd_counter == sent[-1].data[1] & 0x0F
     ref = Link("RTHS")
     assert [bytes(m.data) for m in sent] == [bytes(ref.encode("RTHS_Command", {
         "command_mode": 1 if a else 0, "valve_cmd_v": max(-10.0, min(10.0, v)),
-        "cycle_count": (k * 400_000_000 + k) & 0xFFFFFFFF}, counter=k % 16).data)
+        "cycle_count": (k * 400_000_000 + k) % 65536, "session_id": 0}, counter=k % 16).data)
         for k, (v, a) in enumerate([(0.0, False), (3.3, True), (-12.0, True), (10.0, True), (-1e-9, False),
                                     (9.99999, True)] * 4)]
     assert all(m.arbitration_id == 0x110 and not m.is_extended_id and m.dlc == 8 for m in sent)
@@ -138,7 +139,7 @@ def test_the_command_goes_out_as_the_general_encoder_sends_it(tmp_path, clock):
 def test_a_refused_command_raises_what_the_general_encoder_raises(tmp_path):
     loop = _loop(tmp_path / "run")
     with pytest.raises(ValueError, match="valve_cmd_v = nan"):
-        loop._put(loop._encode_command(1, math.nan, 0), True)
+        loop._put(loop._encode_command(1, math.nan, 0, 0), True)
     loop.bus.shutdown()
     loop.run.close()
 
