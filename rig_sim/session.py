@@ -11,9 +11,10 @@ What passes:
 * OFF (nobody owns the rig): commands of session 0 (null heartbeats, ``rths ping``); ARM with a session
   nonce, the rig's protocol version and its current challenge; RESET_FAULTS with the challenge;
 * ARMED, RUNNING, FAULT (the owner is kept until RESET_FAULTS): the owner's commands, each 1..``max_gap``
-  ticks ahead of the last one taken, and the owner's controls. RESET_FAULTS is also taken from anyone
-  who echoes the current challenge: it only ever brings a faulted rig to OFF (valve at null), and a
-  rig whose controller died must be recoverable without restarting it.
+  ticks ahead of the last one taken, and the owner's controls;
+* RESET_FAULTS, in any state, from anyone who echoes the current challenge (never without it): it
+  only ever brings a faulted rig to OFF (valve at null), and a rig whose controller died must be
+  recoverable without restarting it.
 """
 from __future__ import annotations
 
@@ -91,12 +92,10 @@ class RigSession:
         return True
 
     def _control(self, request: int, session: int, version: int, challenge: int, state: int) -> bool:
-        if request == _RESET and challenge == self.challenge:
-            return True  # see the module docstring
+        if request == _RESET:  # from anyone with the current challenge (see the module docstring)
+            return challenge == self.challenge or self._refuse(STALE_CHALLENGE)
         if self.owner != 0:
             return session == self.owner or self._refuse(FOREIGN_SESSION)
-        if request == _RESET:
-            return self._refuse(STALE_CHALLENGE)
         if request != _ARM or session == 0 or state != OFF:
             return self._refuse(NO_SESSION)
         if version != self.version:
