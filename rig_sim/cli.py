@@ -86,6 +86,7 @@ def report_summary(report) -> dict:
         "faults_injected": report.faults_injected, "valve_holds": report.valve_holds,
         "valve_holds_waived": report.valve_holds_waived,
         "tick_gaps": report.tick_gaps, "max_tick_gap": report.max_tick_gap, "frames": report.link,
+        "session_refusals": report.session_refusals,
         "transitions": report.transitions,
     }
 

@@ -131,7 +131,7 @@ class RigNode(GapHandling, FramesOut):
         self._hold_ns = int(round(settings.valve_hold_s * _NS))
         self._watchdog_ns = int(round(settings.watchdog_timeout_s * _NS))
         self._max_gap = max(1, int(settings.max_catch_up_s / settings.period_s))
-        self.session = RigSession(link, self._max_gap)  # who may drive the rig (rig_sim/session.py)
+        self.session = RigSession(link, self._max_gap, self._period_ns)  # who may drive it (session.py)
         self._next_status_ns = 0
         self._next_hyd_ns = 0
         self._status_dirty = True
@@ -339,7 +339,7 @@ class RigNode(GapHandling, FramesOut):
 
     # ------------------------------------------------------------------ frames in
     def _handle(self, frame: can.Message, now_ns: int) -> None:
-        if not self.session.admit(frame, self.state):  # another session's, a replay, a stale tick
+        if not self.session.admit(frame, self.state, now_ns):  # another session's, a replay, a stale tick
             return
         rx = self.link.classify(frame, now_ns)
         if rx.name == "RTHS_Command":

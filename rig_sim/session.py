@@ -50,13 +50,20 @@ class RigSession:
     link:
         The rig's :class:`rths_common.link.codec.Link` (its DBC gives the protocol version).
     max_gap:
-        The stall bound in ticks: the largest forward jump of ``cycle_count`` taken within a session.
+        The stall bound in ticks: the largest forward jump of ``cycle_count`` taken within a session,
+        beyond the periods that passed on the rig's own clock since the last command it took (when the
+        whole machine stops, rig and controller alike, the controller's tick comes back further ahead
+        than the rig saw time pass; a longer silence has tripped the rig's watchdog already).
+    period_ns:
+        The controller period.
     """
 
-    def __init__(self, link: Any, max_gap: int):
+    def __init__(self, link: Any, max_gap: int, period_ns: int):
         self.link = link
         self.version = protocol_version(link.db)
         self.max_gap = max(1, int(max_gap))
+        self.period_ns = max(1, int(period_ns))
+        self._last_ns = 0
         self.owner = 0
         self.challenge = new_nonce()
         self.last_tick: int | None = None
@@ -64,20 +71,20 @@ class RigSession:
         self.last_refusal = 0
         self.news = True  # RIG_Session should go out (set on every change, cleared when sent)
 
-    def admit(self, frame: Any, state: int) -> bool:
+    def admit(self, frame: Any, state: int, now_ns: int) -> bool:
         """Whether ``frame`` goes on to the link and the node (False: refused and counted)."""
         seen = self.link.peek(frame)
         if seen is None:
             return True  # not ours to judge: the link classifies and counts it
         name, v = seen
         if name == "RTHS_Command":
-            return self._command(int(v["session_id"]), int(v["cycle_count"]))
+            return self._command(int(v["session_id"]), int(v["cycle_count"]), now_ns)
         if name == "RTHS_Control":
             return self._control(int(v["control_request"]), int(v["session_id"]), int(v["protocol_version"]),
                                  int(v["challenge_echo"]), state)
         return True
 
-    def _command(self, session: int, tick: int) -> bool:
+    def _command(self, session: int, tick: int, now_ns: int) -> bool:
         if self.owner == 0:
             return session == 0 or self._refuse(NO_SESSION)
         if session != self.owner:
@@ -86,9 +93,10 @@ class RigSession:
             ahead = tick_delta(tick, self.last_tick)
             if ahead <= 0:
                 return self._refuse(STALE_TICK)
-            if ahead > self.max_gap:
+            if ahead > self.max_gap + max(0, now_ns - self._last_ns) // self.period_ns:
                 return self._refuse(TICK_JUMP)
         self.last_tick = tick
+        self._last_ns = now_ns
         return True
 
     def _control(self, request: int, session: int, version: int, challenge: int, state: int) -> bool:

@@ -124,6 +124,13 @@ def test_an_injected_or_replayed_command_is_refused_at_its_first_frame():
     h.k += h.node._max_gap - 1          # a stall within the bound: taken
     h.command(2.0)
     assert h.node.valve_v == pytest.approx(2.0, abs=1e-3)
+    # the whole machine stopped for 0.5 s: the tick comes back 500 periods + the bound ahead, taken
+    # (the rig's watchdog has tripped meanwhile: it answers at null, as it would after any silence)
+    h.clock.t_ns += 500 * 1_000_000
+    h.k += 500 + h.node._max_gap - 1
+    before = h.node.report.commands_valid
+    h.command(2.0)
+    assert h.node.report.commands_valid == before + 1 and h.node.session.refusals["tick_jump"] == 1
     # the refused frames left the link's alive-counter state alone: no counter error on the owner's stream
     assert h.node.link.stats.per_message["RTHS_Command"]["counter_repeat"] == 0
 
