@@ -12,9 +12,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     common.quiet_runs(args)
     from controller.commands.demo import format_summary, run_demo
+    from controller.commands.demo_bus import private_bus
 
     spec = cliutil.bus_spec_from_args(args)
     bus_args = common.child_bus_args(args, bus_options=True)
+    # a bus of its own unless the user named one (then each rig starts only on a quiet bus)
+    spec, bus_args, private = private_bus(spec, bus_args, channel_given=args.channel is not None,
+                                          port_given=args.hub_port is not None)
     from controller.commands.demo import MachineCannotHold
 
     stop = cliutil.install_stop_handlers()
@@ -23,7 +27,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         result = run_demo(Path(args.out) if args.out else None, spec=spec, bus_args=bus_args,
                           realtime_privileges=not args.no_rt, say=say, progress_factory=common.run_progress(args),
                           stop=stop, cpu=args.cpu, rig_cpu=args.rig_cpu, probe=not args.no_probe,
-                          probe_duration_s=args.probe_duration, force=args.force)
+                          probe_duration_s=args.probe_duration, force=args.force, check_bus=not private)
     except MachineCannotHold as err:
         if args.json:
             cliutil.print_json({"started": False, "machine": err.check.as_dict()})
@@ -40,6 +44,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"wall time: {result.wall_time_s:.0f} s")
     if stop.is_set():
         return cliutil.EXIT_INTERRUPTED
+    aborted = [c for c in result.cases if c["final_state"] != "DONE"]
+    if aborted:  # a demo whose case aborted did not show what it is for: not a success
+        common.say("error: " + "; ".join(f"case {c['label']!r} aborted ({c['abort_reason']}: {c['abort_detail']})"
+                                         for c in aborted))
+        return 1
     return cliutil.EXIT_OK
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controller.commands.demo_bus import check_bus_free
 from controller.commands.rigproc import start_rig, stop_rig
 from controller.runtime.safety import machine_caused_abort
 from rths_common.errors import RthsError
@@ -130,7 +131,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
              say: Callable[[str], None] = lambda s: None, progress_factory=None, stop=None,
              cases: Sequence[DemoCase] = DEMO_CASES, overrides: dict[str, Any] | None = None,
              cpu: int | None = None, rig_cpu: int | None = None, probe: bool = True,
-             probe_duration_s: float = 2.0, force: bool = False) -> DemoResult:
+             probe_duration_s: float = 2.0, force: bool = False, check_bus: bool = False) -> DemoResult:
     """Run the demo; returns what it did (the CLI prints it).
 
     Parameters
@@ -156,6 +157,10 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
         ``label -> (callback, close)`` for a per-run progress display, optional.
     overrides:
         Extra dotted-key overrides applied to every test definition (tests shorten the record).
+    check_bus:
+        Before each rig starts, listen on the bus and refuse (:class:`BusInUseError`) if another rig
+        or controller is on it (the CLI sets it for a bus the user named; its default bus is private,
+        :mod:`controller.commands.demo_bus`).
     """
     from controller.commands.runner import run_test
     from controller.config.testdef import load_test
@@ -201,6 +206,8 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
             rig = None
             try:
                 if not inproc:  # a fresh rig per case: no state (or latched FAULT) carries over
+                    if check_bus:  # a bus the user named: start a rig only where nobody else is
+                        check_bus_free(spec)
                     rig = start_rig(rig_args, out / f"rig-sim-{i}-{attempt}.log", say, env=rig_env)
                     result.rig = f"rig-sim run (real time, one process per case) on {spec.describe()}"
                     result.rig_pids.append(rig.pid)

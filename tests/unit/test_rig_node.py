@@ -18,12 +18,12 @@ from collections import deque
 import can
 import pytest
 
+from controller.runtime.session import ControllerSession
 from rig_sim import frames_out
 from rig_sim import node as rn
 from rig_sim.config import default_rig_config
 from rig_sim.faults import FaultPlan, parse_fault
 from rig_sim.node import NodeSettings, RigNode
-from controller.runtime.session import ControllerSession
 from rig_sim.plant import PlantSample, build_plant
 from rths_common.errors import ConfigError
 from rths_common.link import codec
