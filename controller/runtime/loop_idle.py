@@ -61,12 +61,16 @@ class IdlePhases:
         rig_state: int
         rig_first_fault: int
         rig_status_ns: int | None
+        fb_new: bool
+        cycle: int
+        safety: sf.SafetyMonitor
         hydraulics: dict[str, float]
         session: ControllerSession
 
         def _send(self, name: str, values: dict[str, Any]) -> None: ...
         def _drain(self) -> None: ...
         def _set_state(self, state: str, **why: Any) -> None: ...
+        def _event(self, kind: str, **fields: Any) -> None: ...
         def _cycle_io(self, valve_v: float, active: bool, echo_timeout_s: float | None = None) -> None: ...
 
     def dry_run(self, duration_s: float) -> dict[str, Any]:
@@ -160,19 +164,42 @@ class IdlePhases:
         alive = self.fb_ns is not None and (time.perf_counter_ns() - self.fb_ns) * 1e-9 < 0.05
         if alive and verdict.reason not in ("rig_fault", "feedback_timeout", "non_finite") \
                 and math.isfinite(self.fb_disp_m):
-            # graded stop: hold the current position under control, then valve null
-            hold_at = self.fb_disp_m
-            clock = DeadlineClock(self.dt_s)
-            clock.start()
-            for _ in range(int(round(self.cfg.safety.hold_s / self.dt_s))):
-                if not self.lockstep:
-                    self._drain()
-                    clock.wait()
-                x = self.fb_disp_m
-                valve = self.law.step(hold_at, x, self.fb_force_n) if math.isfinite(x) else 0.0
-                self._cycle_io(valve, active=True)
+            self._hold(self.fb_disp_m)
         self._release(REQ_HOLD)
         self._release(REQ_STOP)
+
+    def _hold(self, hold_at_m: float) -> None:
+        """Graded stop: hold ``hold_at_m`` under closed-loop control for ``hold_s``, then valve null.
+
+        Every cycle of the hold goes through the same safety checks as the test's own cycles (feedback
+        fresh and in time, finite, displacement and force limits, the E2E error rate, the rig's state,
+        and the hold's own tracking: the measured position against the position held). Any STOP
+        verdict cuts to valve null at once: the abort may have been caused by the measurement itself
+        (a force limit, a corrupted stream), and a closed loop on a bad measurement is what must not go on.
+        """
+        clock = DeadlineClock(self.dt_s)
+        clock.start()
+        for _ in range(int(round(self.cfg.safety.hold_s / self.dt_s))):
+            if not self.lockstep:
+                self._drain()
+                clock.wait()
+            x, f_n = self.fb_disp_m, self.fb_force_n
+            fresh = self.fb_new or self.lockstep  # lockstep: the reply to the last command, waited for
+            self.fb_new = False
+            age_s = 0.0 if self.lockstep or self.fb_ns is None else (time.perf_counter_ns() - self.fb_ns) * 1e-9
+            valve = self.law.step(hold_at_m, x, f_n) if math.isfinite(x) else 0.0
+            verdict = self.safety.check(
+                cycle=self.cycle, feedback_new=fresh, feedback_age_s=age_s, measured_m=x, force_n=f_n,
+                target_m=hold_at_m, command_m=hold_at_m, valve_v=valve, late=False, tracking=True,
+                rig_fault=FAULT_NAMES.get(self.rig_first_fault, "?") if self.rig_state == RIG_FAULT else None)
+            if verdict is not None and verdict.level == sf.STOP:
+                log.error("abort hold cut to valve null: %s", verdict.detail)
+                self._event("hold_cut", reason=verdict.reason, detail=verdict.detail)
+                return
+            self._cycle_io(valve, active=True)
+            if self.lockstep and not self.fb_new:
+                self._event("hold_cut", reason="feedback_timeout", detail="no reply in lockstep during the hold")
+                return
 
     def _release(self, request: int) -> None:
         """Valve null and a rig request, a few periods of null commands so the rig sees both."""

@@ -8,6 +8,8 @@ this controller must not arm: another session owns the rig, or its protocol vers
 """
 from __future__ import annotations
 
+from typing import Any
+
 from rths_common.link.session import REFUSAL_NAME, TICK_MODULO, new_nonce, protocol_version
 from rths_common.link.values import ControlRequest
 
@@ -23,7 +25,7 @@ class ControllerSession:
         The controller's cantools database (its layout gives :attr:`version`).
     """
 
-    def __init__(self, db):
+    def __init__(self, db: Any):
         self.version = protocol_version(db)
         self.nonce = new_nonce()
         self.tag = 0                  # session_id of the commands sent now
