@@ -54,6 +54,10 @@ class BusError(RthsError, OSError):
     """A CAN bus could not be opened or used (unknown interface, busy port, missing device)."""
 
 
+class OutputError(RthsError, OSError):
+    """The output (run) folder cannot be created or written (names the folder and the system's reason)."""
+
+
 class LinkTimeoutError(RthsError, TimeoutError):
     """No valid frame arrived within the allowed time."""
 

@@ -168,7 +168,15 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
 
     t0 = time.monotonic()
     out = Path(out_dir) if out_dir is not None else Path(f"demo-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
+    try:  # before anything starts: a folder that cannot be written is an error, not a traceback
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".rths-write-check"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        from rths_common.errors import OutputError
+
+        raise OutputError(f"cannot write the demo's output folder {out}: {err.strerror or err}") from err
     inproc = spec.interface == "rigsim"
     common: dict[str, Any] = {"test.clock": "lockstep" if inproc else "realtime", "output.report": False,
                               **DEMO_SAFETY}

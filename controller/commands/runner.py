@@ -179,11 +179,17 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
     tel = read_telemetry(path)
     metrics = compute_metrics(cfg, tel, result, link.stats.as_dict(), source,
                               noise_rms_m=getattr(source, "noise_rms_m", None))
-    run.write_json("metrics.json", metrics)
-    if cfg.output.can_log != "none":
-        export_can_log(path, cfg.output.can_log, meta["start_wall_time"])
-    if hasattr(source, "save"):
-        source.save(path)
+    try:
+        run.write_json("metrics.json", metrics)
+        if cfg.output.can_log != "none":
+            export_can_log(path, cfg.output.can_log, meta["start_wall_time"])
+        if hasattr(source, "save"):
+            source.save(path)
+    except OSError as err:  # disk full after the run: the rig is released already, the data kept so far
+        from rths_common.errors import OutputError
+
+        raise OutputError(f"the test ended {result.final_state}, but its run folder {path} cannot be written "
+                          f"({err.strerror or err}): it keeps the {len(tel)} telemetry rows written before") from err
     if cfg.output.report:
         try:
             from controller.reports.report import build_report

@@ -320,6 +320,8 @@ class ControlLoop(IdlePhases):
                 else:
                     target = _cosine_ramp(last_cmd, x_home, j, n)
                 verdict = self._one_cycle(state, j, target)
+                if verdict is None and state != sf.RAMP_OUT and self.run.write_error is not None:
+                    verdict = self._ramp_out_unrecorded(self._last_target, x_home, n_out)  # disk full
                 if verdict is not None:
                     return verdict, (run_start, self.cycle if state == sf.RUNNING else run_end)
                 if state == sf.RUNNING:

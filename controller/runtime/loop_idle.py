@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from controller.config.testdef import TestConfig
     from controller.control.law import DisplacementLaw
     from controller.runtime.session import ControllerSession
+    from controller.runtime.telemetry import RunFolder
 
 log = logging.getLogger("controller.runtime.loop")  # the loop's log: quiet_runs and users filter it
 
@@ -64,6 +65,7 @@ class IdlePhases:
         fb_new: bool
         cycle: int
         safety: sf.SafetyMonitor
+        run: RunFolder
         hydraulics: dict[str, float]
         session: ControllerSession
 
@@ -71,6 +73,7 @@ class IdlePhases:
         def _drain(self) -> None: ...
         def _set_state(self, state: str, **why: Any) -> None: ...
         def _event(self, kind: str, **fields: Any) -> None: ...
+        def _one_cycle(self, state: str, j: int, fixed_target: float | None) -> sf.Verdict | None: ...
         def _cycle_io(self, valve_v: float, active: bool, echo_timeout_s: float | None = None) -> None: ...
 
     def dry_run(self, duration_s: float) -> dict[str, Any]:
@@ -152,6 +155,24 @@ class IdlePhases:
                 return v
         self._set_state(sf.ARMED)
         return self._idle_cycles(lambda: self.rig_state == RIG_RUNNING, t, REQ_RUN, "start running")
+
+    def _ramp_out_unrecorded(self, from_m: float, home_m: float, n: int) -> sf.Verdict:
+        """The run folder stopped taking writes (disk full, I/O error): ramp out to the start position
+        as at the end of a test, under the same checks, then stop with ``write_error``; the folder keeps
+        what was written before (the files are appended chunk by chunk)."""
+        err = self.run.write_error
+        why = getattr(err, "strerror", None) or str(err)
+        log.error("cannot write the run folder %s (%s): ramping out", self.run.path, why)
+        self._set_state(sf.RAMP_OUT, reason="write_error")
+        for j in range(n):
+            target = from_m + (home_m - from_m) * (0.5 - 0.5 * math.cos(math.pi * (j + 1) / n))
+            verdict = self._one_cycle(sf.RAMP_OUT, j, target)
+            if verdict is not None:
+                return verdict
+        return sf.Verdict(sf.STOP, "write_error",
+                          f"cannot write the run folder {self.run.path} ({why}) at cycle {self.cycle}: ramped "
+                          f"out to the start position; the folder keeps the {self.run.telemetry.total} "
+                          f"telemetry rows written before")
 
     def _finish(self) -> None:
         self._set_state(sf.DONE)

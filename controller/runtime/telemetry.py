@@ -26,6 +26,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from rths_common.errors import OutputError
 from rths_common.jsonsafe import sanitize
 
 TELEMETRY_BIN = "telemetry.bin"
@@ -78,6 +79,8 @@ class ChunkWriter:
         self.n = 0
         self.total = 0
         self._fh = open(path, "ab", buffering=0)
+        self.error: OSError | None = None  # the first write that failed (the run goes on, see flush)
+        self.lost = 0                      # records not written because of it
         self._packer = record_struct(dtype)
         self._raw = memoryview(self.buf).cast("B")
 
@@ -108,14 +111,27 @@ class ChunkWriter:
         self.n += 1
 
     def flush(self) -> None:
+        """Append the chunk to the file. A write that fails (disk full, I/O error) never raises here:
+        the loop must be able to ramp out. The error is kept (:attr:`error`), the file keeps what was
+        written before it, and later records are counted in :attr:`lost` instead of written."""
         if self.n:
-            self._fh.write(self.buf[: self.n].tobytes())
-            self.total += self.n
+            if self.error is None:
+                try:
+                    self._fh.write(self.buf[: self.n].tobytes())
+                    self.total += self.n
+                except OSError as err:
+                    self.error = err
+                    self.lost += self.n
+            else:
+                self.lost += self.n
             self.n = 0
 
     def close(self) -> None:
         self.flush()
-        self._fh.close()
+        try:
+            self._fh.close()
+        except OSError as err:
+            self.error = self.error or err
 
 
 class RunFolder:
@@ -123,16 +139,25 @@ class RunFolder:
 
     def __init__(self, path: Path, extra_columns: Sequence[str], chunk_cycles: int):
         self.path = Path(path)
-        self.path.mkdir(parents=True, exist_ok=True)
-        (self.path / "plots").mkdir(exist_ok=True)
         self.dtype = telemetry_dtype(extra_columns)
-        (self.path / TELEMETRY_SCHEMA).write_text(json.dumps(
-            {"descr": [(n, self.dtype.fields[n][0].str) for n in self.dtype.names],
-             "itemsize": self.dtype.itemsize, "byteorder": "little"}, indent=1))
-        self.telemetry = ChunkWriter(self.path / TELEMETRY_BIN, self.dtype, chunk_cycles)
-        self.frames = ChunkWriter(self.path / FRAMES_BIN, FRAME_DTYPE, max(256, chunk_cycles * 4))
-        self._events = open(self.path / EVENTS, "a", buffering=1)
+        try:  # before anything moves: a folder that cannot be written is an error, not a traceback
+            self.path.mkdir(parents=True, exist_ok=True)
+            (self.path / "plots").mkdir(exist_ok=True)
+            (self.path / TELEMETRY_SCHEMA).write_text(json.dumps(
+                {"descr": [(n, self.dtype.fields[n][0].str) for n in self.dtype.names],
+                 "itemsize": self.dtype.itemsize, "byteorder": "little"}, indent=1))
+            self.telemetry = ChunkWriter(self.path / TELEMETRY_BIN, self.dtype, chunk_cycles)
+            self.frames = ChunkWriter(self.path / FRAMES_BIN, FRAME_DTYPE, max(256, chunk_cycles * 4))
+            self._events = open(self.path / EVENTS, "a", buffering=1)
+        except OSError as err:
+            raise OutputError(f"cannot create the run folder {self.path}: {err.strerror or err}") from err
+        self._events_error: OSError | None = None
         self._t0 = time.time()
+
+    @property
+    def write_error(self) -> OSError | None:
+        """The first write to the run folder that failed during the run (None: all written)."""
+        return self.telemetry.error or self.frames.error or self._events_error
 
     def write_text(self, name: str, text: str) -> None:
         (self.path / name).write_text(text)
@@ -144,7 +169,11 @@ class RunFolder:
 
     def event(self, kind: str, **fields: Any) -> None:
         rec = {"wall_time": round(time.time(), 6), "kind": kind, **fields}
-        self._events.write(json.dumps(sanitize(rec)) + "\n")
+        if self._events_error is None:
+            try:
+                self._events.write(json.dumps(sanitize(rec)) + "\n")
+            except OSError as err:  # as ChunkWriter.flush: kept, never raised mid-run
+                self._events_error = err
 
     def frame(self, t_s: float, msg, rx: bool) -> None:
         data = msg.data
@@ -170,7 +199,10 @@ class RunFolder:
     def close(self) -> None:
         self.telemetry.close()
         self.frames.close()
-        self._events.close()
+        try:
+            self._events.close()
+        except OSError as err:
+            self._events_error = self._events_error or err
 
 
 def read_schema(run_dir: Path) -> np.dtype:

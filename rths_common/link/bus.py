@@ -185,5 +185,7 @@ def open_bus(spec: BusSpec, *, receive_own_messages: bool = False) -> can.BusABC
         return can.Bus(interface=spec.interface, **kwargs)
     except can.CanInterfaceNotImplementedError as err:
         raise BusError(f"CAN interface {spec.interface!r} is not usable here: {err}") from err
-    except (can.CanError, OSError, ValueError, TypeError, ImportError) as err:
-        raise BusError(f"cannot open {spec.describe()}: {err}") from err
+    except Exception as err:  # noqa: BLE001 - a backend's own failure (a missing vendor library ends in
+        # NameError inside python-can's kvaser module, others in OSError, ImportError, ...) is the user's
+        # setup, never a traceback
+        raise BusError(f"cannot open {spec.describe()}: {type(err).__name__}: {err}") from err
