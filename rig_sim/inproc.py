@@ -61,6 +61,10 @@ class _Pipe(can.BusABC):
         return None
 
 
+# what python-can itself may pass to any interface (from its configuration or the caller)
+_PYTHON_CAN_KEYWORDS = frozenset(("can_filters", "bitrate", "receive_own_messages", "fd", "data_bitrate"))
+
+
 class RigSimBus(can.BusABC):
     """The controller's side of an in-process simulated rig."""
 
@@ -72,6 +76,10 @@ class RigSimBus(can.BusABC):
         from rig_sim.node import NodeSettings, RigNode
         from rig_sim.plant import build_plant
 
+        unknown = sorted(set(kwargs) - _PYTHON_CAN_KEYWORDS)
+        if unknown:  # a typo must not pass for an option (python-can hands every --bus-option on)
+            raise ValueError(f"rigsim: unknown bus option(s) {', '.join(unknown)}; it takes rate_hz, seed, "
+                             f"faults, watchdog_s, valve_hold_s")
         name = str(channel or "default")
         if name == "default":
             cfg = rigcfg.default_rig_config()

@@ -47,7 +47,25 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                         "rate_hz=1000 for -i rigsim); values are TOML (numbers, true/false, strings)")
 
 
+# classic CAN: 1 Mbit/s at most; 5 kbit/s is the lowest rate a CAN controller is commonly set to
+BITRATE_RANGE = (5_000, 1_000_000)
+
+
+def check_bus_arguments(args: argparse.Namespace) -> None:
+    """Refuse bus options outside what a bus can be (before anything waits on them)."""
+    from rths_common.errors import ConfigError
+
+    lo, hi = BITRATE_RANGE
+    if args.bitrate is not None and not lo <= args.bitrate <= hi:
+        raise ConfigError(f"expected {lo} <= --bitrate <= {hi} bit/s (classic CAN), got {args.bitrate}",
+                          source="command line", key="--bitrate")
+    if args.hub_port is not None and not 1 <= args.hub_port <= 65535:
+        raise ConfigError(f"expected 1 <= --hub-port <= 65535 (a TCP port), got {args.hub_port}",
+                          source="command line", key="--hub-port")
+
+
 def bus_spec_from_args(args: argparse.Namespace) -> busmod.BusSpec:
+    check_bus_arguments(args)
     spec = busmod.resolve(args.interface, args.channel, args.bitrate, hub_port=args.hub_port,
                           can_context=args.can_context)
     options = parse_key_values(args.bus_option, "--bus-option")

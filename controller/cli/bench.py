@@ -20,8 +20,19 @@ def cmd_ping(args: argparse.Namespace) -> int:
     if not 0 < args.rate <= 10000:
         raise ConfigError(f"expected 0 < --rate <= 10000 Hz, got {args.rate:g}", source="command line",
                           key="rate")
+    if not 0 <= args.wait <= 3600:
+        raise ConfigError(f"expected 0 <= --wait <= 3600 s, got {args.wait:g}", source="command line", key="wait")
     db = load_database(args.dbc)
     spec = cliutil.bus_spec_from_args(args)
+    if spec.bitrate:  # a command and its feedback per period must fit on the wire
+        from rths_common.link.wire import bus_load
+
+        load = bus_load(2 * args.rate, spec.bitrate)
+        if load > 1.0:
+            top = args.rate / load
+            raise ConfigError(f"expected --rate <= {top:.0f} Hz at {spec.bitrate} bit/s (a command and its "
+                              f"feedback per period, 8-byte frames), got {args.rate:g} Hz: "
+                              f"{100 * load:.0f} % bus load", source="command line", key="rate")
     stop = cliutil.install_stop_handlers()
     bus = busmod.open_bus(spec)
     try:

@@ -17,15 +17,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     from controller.config.testdef import load_test
 
     overrides = cliutil.parse_key_values(args.set, "--set")
+    origins = {k: "command line (--set)" for k in overrides}
     if args.rate is not None:
         overrides["test.rate_hz"] = args.rate
+        origins["test.rate_hz"] = "command line (--rate)"
     if args.clock is not None:
         overrides["test.clock"] = args.clock
+        origins["test.clock"] = "command line (--clock)"
     if args.bitrate is not None:
         overrides["test.bitrate_bit_per_s"] = args.bitrate
+        origins["test.bitrate_bit_per_s"] = "command line (--bitrate)"
     if args.no_report:
         overrides["output.report"] = False
-    cfg = load_test(args.test, overrides, faults=args.fault or ())
+    cfg = load_test(args.test, overrides, faults=args.fault or (), origins=origins)
     spec = cliutil.bus_spec_from_args(args)
     common.no_rt_hub(args)
     machine = None

@@ -14,9 +14,10 @@ import can
 import numpy as np
 
 from controller.reports.numbers import percentiles
+from controller.runtime.session import crc_hint
 from controller.runtime.timing import DeadlineClock
 from rths_common.errors import LinkTimeoutError
-from rths_common.link.codec import COUNTER_MODULO, Link
+from rths_common.link.codec import COUNTER_MODULO, NOT_FOR_US, Link
 from rths_common.link.session import TICK_MODULO
 
 
@@ -35,7 +36,10 @@ class PingResult:
         return {
             "bus": bus, "sent": self.sent, "received": self.received, "lost": self.lost,
             "rtt_us": percentiles(self.rtt_us, ("p50", "p90", "p99", "max", "mean")),
-            "errors": self.link.stats.errors, "lost_frames_by_counter": self.link.stats.lost_frames,
+            # frames of our own node (a bus that loops them back, e.g. udp_multicast) are no errors
+            "errors": {k: v for k, v in self.link.stats.errors.items() if k != NOT_FOR_US},
+            "own_frames_heard": self.link.stats.classes[NOT_FOR_US],
+            "lost_frames_by_counter": self.link.stats.lost_frames,
             "late_sends": self.late_sends, "duration_s": self.duration_s,
             "interrupted": self.interrupted,
         }
@@ -61,7 +65,9 @@ def wait_for_rig(bus: can.BusABC, link: Link, timeout_s: float) -> None:
                 _drain(bus, link, 0.05)
                 link.reset_stats()  # count from a clean slate: probes are not part of the result
                 return
-    raise LinkTimeoutError(f"no RIG_Feedback within {timeout_s:g} s: is rig-sim running on this bus?")
+    raise LinkTimeoutError(f"no RIG_Feedback within {timeout_s:g} s: is rig-sim running on this bus?"
+                           + crc_hint(link))
+
 
 
 def _drain(bus: can.BusABC, link: Link, seconds: float) -> None:

@@ -142,10 +142,12 @@ ENV_OVERRIDES = {"RTHS_RATE_HZ": ("test.rate_hz", float), "RTHS_CLOCK": ("test.c
 
 
 def load_test(path: str | Path, overrides: Mapping[str, Any] | None = None,
-              faults: Sequence[str] = ()) -> TestConfig:
+              faults: Sequence[str] = (), origins: Mapping[str, str] | None = None) -> TestConfig:
     """Load a test file with environment and command-line overrides (dotted keys).
 
-    ``faults`` (``rths run --fault KIND:k=v,...``) are appended to the file's ``[[faults]]``."""
+    ``faults`` (``rths run --fault KIND:k=v,...``) are appended to the file's ``[[faults]]``. An error
+    about a key that an override set names where it came from: ``origins[key]`` (e.g. ``"command line
+    (--rate)"``), else ``"command line"``, or ``"environment (RTHS_...)"``; not the file."""
     from controller.runtime.faultinject import parse_cycle_fault
 
     data = load_toml(path)
@@ -154,19 +156,47 @@ def load_test(path: str | Path, overrides: Mapping[str, Any] | None = None,
         existing = data.get("faults", [])
         data["faults"] = [*existing, *extra] if isinstance(existing, list) else existing  # (not a list: refused below)
     merged: dict[str, Any] = {}
+    where: dict[str, str] = {}
     for env, (key, conv) in ENV_OVERRIDES.items():
         if env in os.environ:
+            where[key] = f"environment ({env})"
             try:
                 merged[key] = conv(os.environ[env])
             except ValueError:
                 raise ConfigError(f"expected a {conv.__name__}, got {os.environ[env]!r}",
                                   source="environment", key=env) from None
     merged.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    where.update({k: (origins or {}).get(k, "command line") for k, v in (overrides or {}).items() if v is not None})
     for key, value in merged.items():
         set_dotted(data, key, value)
-    cfg = from_mapping(TestConfig, data, source=str(path))
-    check_parts(cfg, str(path))
+    try:
+        cfg = from_mapping(TestConfig, data, source=str(path))
+        check_parts(cfg, str(path))
+    except ConfigError as err:
+        origin = next((o for k, o in where.items() if err.key == k or (err.key or "").startswith(k + ".")), None)
+        if origin is None:
+            raise
+        raise ConfigError(err.message, source=f"{origin}, over {path}", key=err.key) from None
     return cfg
+
+
+def _check_below_nyquist(target: Any, rate_hz: float, source: str) -> None:
+    """Every frequency of a target (fields in Hz) below half the control rate: a sine at 1 MHz sampled
+    at 1 kHz is an alias, not the test that was asked for (it ran DONE at J2 26,182,324 %)."""
+    import dataclasses
+
+    from rths_common.tomlconfig import _META
+
+    limit = rate_hz / 2.0
+    for f in dataclasses.fields(target):
+        if (f.metadata.get(_META) or {}).get("unit") != "Hz":
+            continue
+        value = getattr(target, f.name)
+        for v in value if isinstance(value, (tuple, list)) else (value,):
+            if v is not None and not v < limit:
+                raise ConfigError(f"expected {f.name} < rate_hz / 2 = {limit:g} Hz (the Nyquist frequency of "
+                                  f"the control rate {rate_hz:g} Hz), got {v:g}", source=source,
+                                  key=f"target.{f.name}")
 
 
 def check_parts(cfg: TestConfig, source: str) -> None:
@@ -183,6 +213,7 @@ def check_parts(cfg: TestConfig, source: str) -> None:
             raise ConfigError(f"expected kind one of {', '.join(map(repr, targets.TARGET_KINDS))}, got {kind!r}",
                               source=source, key="target.kind")
         target = targets.target_from_mapping(cfg.target, source=source, prefix="target")
+        _check_below_nyquist(target, cfg.test.rate_hz, source)
         duration_s = getattr(target, "duration_s", None)
         if duration_s is not None and duration_s > MAX_TARGET_DURATION_S:
             # the target is precomputed at the control rate: 1e12 s asked numpy for 7 PiB

@@ -26,6 +26,7 @@ from controller.runtime.rig_values import (
     RIG_RUNNING,
     RIG_STATE_NAMES,
 )
+from controller.runtime.session import crc_hint
 from controller.runtime.timing import DeadlineClock
 from rths_common.link import codec
 
@@ -112,7 +113,7 @@ class IdlePhases:
             if time.monotonic() > deadline:
                 return sf.Verdict(sf.STOP, "rig_not_ready",
                                   f"rig did not {what} within {timeout_s:g} s (rig state "
-                                  f"{RIG_STATE_NAMES.get(self.rig_state, self.rig_state)})")
+                                  f"{RIG_STATE_NAMES.get(self.rig_state, self.rig_state)})" + crc_hint(self.link))
             if request is not None and time.monotonic() - last_req > 0.05:
                 self._send("RTHS_Control", self.session.control(request))
                 last_req = time.monotonic()

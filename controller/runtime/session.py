@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from rths_common.link.codec import CRC_ERROR
 from rths_common.link.session import REFUSAL_NAME, TICK_MODULO, new_nonce, protocol_version
 from rths_common.link.values import ControlRequest
 
@@ -81,3 +82,11 @@ class ControllerSession:
             tick = self._last_tick + 1
         self._last_tick = tick
         return tick % TICK_MODULO
+
+
+def crc_hint(link: Any) -> str:
+    """What to add to "the rig did not answer" when its frames arrive but fail their E2E CRC (a rig
+    with another DBC or other E2E data IDs answers, and every answer is refused)."""
+    bad = sum(link.stats.per_message[m][CRC_ERROR] for m in ("RIG_Feedback", "RIG_Status", "RIG_Session"))
+    return (f" ({bad} frames from the rig arrived but failed their E2E CRC: does it use another DBC or "
+            f"other E2E data IDs than this program?)") if bad else ""
