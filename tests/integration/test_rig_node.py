@@ -43,6 +43,7 @@ RELAXED_WATCHDOG = ("--watchdog", "0.5")
 COMMANDER = r'''
 import json, math, os, sys, time
 from rths_common.link import hub
+from controller.runtime.session import ControllerSession
 from rths_common.link.codec import Link
 from rths_common.realtime import enter_realtime
 
@@ -54,6 +55,7 @@ enter_realtime(role="controller")
 mode, seconds, amp_v, freq_hz = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 bus = hub.connect(int(os.environ["RTHS_HUB_PORT"]))
 link = Link("RTHS")
+session = ControllerSession(link.db)  # the session rules (docs/protocol.md "Sessions")
 period = 1e-3
 state = [None]
 k = [0]
@@ -67,12 +69,14 @@ def drain(until):
         rx = link.classify(frame, time.perf_counter_ns())
         if rx.name == "RIG_Status" and rx.usable:
             state[0] = int(rx.values["rig_state"])
+        if rx.name == "RIG_Session" and rx.usable:
+            session.note(rx.values)
         if left <= 0:
             return
 
 def command(active, volts):
     bus.send(link.encode("RTHS_Command", {"command_mode": int(active), "valve_cmd_v": volts,
-                                           "cycle_count": k[0]}))
+                                           "cycle_count": session.tick(k[0]), "session_id": session.tag}))
     k[0] += 1
 
 def request(req, want, stream):
@@ -81,7 +85,7 @@ def request(req, want, stream):
     last = -1.0
     while state[0] not in (want, 3) and time.perf_counter() < deadline:
         if time.perf_counter() - last > 0.05:
-            bus.send(link.encode("RTHS_Control", {"control_request": req}))
+            bus.send(link.encode("RTHS_Control", session.control(req)))
             last = time.perf_counter()
         if stream:
             command(False, 0.0)
@@ -96,7 +100,8 @@ if lockstep:
     payloads = []
     for i in range(int(seconds / period)):
         v = amp_v * math.sin(2 * math.pi * freq_hz * i * period)
-        msg = link.encode("RTHS_Command", {"command_mode": 1, "cycle_count": i, "valve_cmd_v": v})
+        msg = link.encode("RTHS_Command", {"command_mode": 1, "cycle_count": session.tick(k[0] + i),
+                                           "valve_cmd_v": v, "session_id": session.tag})
         bus.send(msg)
         echo = msg.data[1] & 0x0F
         deadline = time.perf_counter() + 2.0
@@ -115,7 +120,7 @@ else:
         command(True, amp_v * math.sin(2 * math.pi * freq_hz * (nxt - t0)))
         nxt += period  # absolute deadlines: after a stall the missed commands go out in a burst
         drain(nxt)
-bus.send(link.encode("RTHS_Control", {"control_request": 4}))
+bus.send(link.encode("RTHS_Control", session.control(4)))
 time.sleep(0.05)
 bus.shutdown()
 '''
