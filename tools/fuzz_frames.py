@@ -57,7 +57,6 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 import can  # noqa: E402
-from cantools.autosar import apply_profile2_crc  # noqa: E402
 
 from rths_common.link import codec  # noqa: E402
 
@@ -77,7 +76,7 @@ class _Proto:
     frame_id: int
     sender: str
     msg: Any
-    data_id: int
+    data_ids: tuple[int, ...]
     # (signal, out-of-range raw intervals [(lo, hi), ...]) for signals that have any
     out_of_range: list[tuple[str, list[tuple[int, int]]]] = field(default_factory=list)
     baseline_raw: dict[str, int] = field(default_factory=dict)
@@ -132,7 +131,7 @@ def protocol_table(db) -> list[_Proto]:
     table = []
     for name, sender in codec.SENDER.items():
         msg = db.get_message_by_name(name)
-        p = _Proto(name, msg.frame_id, sender, msg, int(msg.dbc.attributes["E2E_DataID"].value))
+        p = _Proto(name, msg.frame_id, sender, msg, codec._data_ids(msg) or (0,) * 16)
         for sig in msg.signals:
             if sig.name in (codec.E2E_CRC, codec.E2E_COUNTER):
                 continue
@@ -202,7 +201,7 @@ class Fuzzer:
         data[codec.E2E_CRC] = 0
         data[codec.E2E_COUNTER] = self.rng.randrange(16)
         payload = p.msg.encode(data, scaling=False, strict=False, padding=False)
-        return bytes(apply_profile2_crc(payload, p.data_id))
+        return bytes(codec.apply_e2e(payload, p.data_ids))
 
     def next_frame(self) -> can.Message:
         kind = self.rng.choices(self.kinds, self.weights)[0]

@@ -90,17 +90,41 @@ def load_database(path: str | Path | None = None) -> cantools.database.can.Datab
             raise DbcError(f"{path}: message {name} lacks signal(s) {', '.join(missing)}")
         if msg.length != 8:
             raise DbcError(f"{path}: message {name} must be 8 bytes, is {msg.length}")
-        if _data_id(msg) is None:
-            raise DbcError(f"{path}: message {name} has no E2E_DataID attribute")
+        try:
+            ids = _data_ids(msg)
+        except ValueError as err:
+            raise DbcError(f"{path}: message {name}: {err}") from None
+        if ids is None:
+            raise DbcError(f"{path}: message {name} has no E2E_DataIDList attribute")
     return db
 
 
-def _data_id(msg: Any) -> int | None:
+def _data_ids(msg: Any) -> tuple[int, ...] | None:
+    """The message's E2E profile 2 DataIDList: 16 data IDs indexed by the alive counter, from the DBC
+    attribute ``E2E_DataIDList`` ("16,17,..."); None if it has none."""
     try:
-        attr = msg.dbc.attributes.get("E2E_DataID")
+        listed = msg.dbc.attributes.get("E2E_DataIDList")
     except AttributeError:
         return None
-    return None if attr is None else int(attr.value)
+    if listed is None or not str(listed.value).strip():
+        return None
+    try:
+        ids = tuple(int(v, 0) for v in str(listed.value).replace(" ", "").split(","))
+    except ValueError:
+        raise ValueError(f"E2E_DataIDList {listed.value!r} is not a comma-separated list of integers") from None
+    if len(ids) != 16 or not all(0 <= i <= 255 for i in ids):
+        raise ValueError(f"expected an E2E_DataIDList of 16 data IDs in 0..255, got {listed.value!r}")
+    return ids
+
+
+def apply_e2e(payload: bytes | bytearray, data_ids: tuple[int, ...]) -> bytearray:
+    """cantools' ``apply_profile2_crc`` with the data ID the DataIDList gives for the payload's counter."""
+    return apply_profile2_crc(bytes(payload), data_ids[payload[1] & 0x0F])
+
+
+def check_e2e(payload: bytes | bytearray, data_ids: tuple[int, ...]) -> bool:
+    """cantools' ``check_profile2_crc`` with the data ID of the payload's counter."""
+    return bool(check_profile2_crc(bytes(payload), data_ids[payload[1] & 0x0F]))
 
 
 _Message = can.Message
@@ -136,7 +160,7 @@ class Received:
 @dataclass(slots=True)
 class _MsgInfo:
     msg: Any
-    data_id: int
+    data_ids: tuple[int, ...]
     ranges: list[tuple[str, float, float, frozenset[int] | None]]
     own: bool  # sent by this node: classified not_for_us on receipt
     # cantools' name/frame_id/length are properties: read once, not per frame
@@ -199,7 +223,10 @@ class Link:
         #: messages that go through cantools instead of the compiled codec, and why
         self.fallback_reasons: dict[str, str] = {}
         for msg in self.db.messages:
-            data_id = _data_id(msg)
+            try:
+                data_ids = _data_ids(msg)
+            except ValueError:
+                data_ids = None  # load_database refuses such a file; a database built otherwise: 0
             ranges = []
             for sig in msg.signals:
                 if sig.name in (E2E_CRC, E2E_COUNTER):
@@ -211,14 +238,12 @@ class Link:
                 hi = math.inf if sig.maximum is None else float(sig.maximum) + slack
                 choices = frozenset(int(k) for k in sig.choices) if sig.choices else None
                 ranges.append((sig.name, lo, hi, choices))
-            info = _MsgInfo(msg, data_id if data_id is not None else 0, ranges, SENDER.get(msg.name) == node,
+            info = _MsgInfo(msg, data_ids if data_ids is not None else (0,) * 16, ranges, SENDER.get(msg.name) == node,
                             msg.name, msg.frame_id, msg.length)
             reason = (unsupported_reason(msg, E2E_CRC, E2E_COUNTER) if compiled
                       else "compiled codec switched off")
-            if reason is None and not 0 <= info.data_id <= 255:
-                reason = f"E2E data ID {info.data_id} is not one byte"
             if reason is None:
-                info.compiled = CompiledMessage(msg, info.data_id, ranges, E2E_CRC, E2E_COUNTER)
+                info.compiled = CompiledMessage(msg, info.data_ids, ranges, E2E_CRC, E2E_COUNTER)
             else:
                 self.fallback_reasons[msg.name] = reason
                 log.debug("message %s is encoded and decoded by cantools: %s", msg.name, reason)
@@ -266,7 +291,7 @@ class Link:
             if detail is not None:  # same exception, a message that names signal, value and range
                 err.args = (f"message {info.msg.name}: {detail} ({err})",)
             raise
-        return apply_profile2_crc(payload, info.data_id)
+        return apply_e2e(payload, info.data_ids)
 
     def encoder(self, name: str, signals: tuple[str, ...]) -> Callable[..., can.Message]:
         """``encode(*values)``: :meth:`encode` of message ``name`` with the values of ``signals`` given
@@ -342,7 +367,7 @@ class Link:
                 return Received(OUT_OF_RANGE, name)
         else:
             data = bytes(data)
-            if not check_profile2_crc(data, info.data_id):
+            if not check_e2e(data, info.data_ids):
                 return Received(CRC_ERROR, name)
             values = info.msg.decode(data, decode_choices=False, scaling=True)
             for sig_name, lo, hi, choices in info.ranges:
@@ -449,7 +474,7 @@ class Link:
             comp = info.compiled
             if comp is not None:
                 values = comp.decode(data) if comp.crc_ok(data) else None
-            elif check_profile2_crc(bytes(data), info.data_id):
+            elif check_e2e(data, info.data_ids):
                 values = info.msg.decode(bytes(data), decode_choices=False, scaling=True)
                 if any(not lo <= values[n] <= hi or (ch is not None and int(values[n]) not in ch)
                        for n, lo, hi, ch in info.ranges):

@@ -150,7 +150,7 @@ class CompiledMessage:
     msg:
         The cantools message.
     data_id:
-        Its AUTOSAR E2E profile 2 data ID.
+        Its AUTOSAR E2E profile 2 DataIDList (16 data IDs, indexed by the alive counter), or one data ID.
     rx_ranges:
         ``(signal, lo, hi, choices)`` per signal the receiver checks: a decoded value outside
         ``[lo, hi]``, or (with a value table) whose ``int`` is not in ``choices``, rejects the frame.
@@ -159,7 +159,7 @@ class CompiledMessage:
         ``counter`` argument of :meth:`encode`; every other signal comes from the ``values`` mapping.
     """
 
-    def __init__(self, msg: Any, data_id: int, rx_ranges: Iterable[tuple[str, float, float, Any]],
+    def __init__(self, msg: Any, data_id: Any, rx_ranges: Iterable[tuple[str, float, float, Any]],
                  crc_signal: str, counter_signal: str):
         reason = unsupported_reason(msg, crc_signal, counter_signal)
         if reason is not None:
@@ -219,7 +219,7 @@ class CompiledMessage:
         return consts["decode"]
 
     def crc_ok(self, data: bytes | bytearray) -> bool:
-        """``check_profile2_crc(data, data_id)`` for an 8-byte payload."""
+        """``check_profile2_crc(data, data_ids[data[1] & 0xF])`` for an 8-byte payload."""
         return self.crc(data) == data[0]
 
 

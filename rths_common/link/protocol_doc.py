@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import cantools
 
-from rths_common.link.codec import SENDER, _data_id
+from rths_common.link.codec import SENDER, _data_ids
 
 _SEND_TYPE = {"Cyclic": "cyclic", "Event": "event", "CyclicAndEvent": "cyclic + on change"}
 
@@ -26,14 +26,23 @@ def _signal(sig) -> str:
     return f"`{sig.name}` {rng}{res}"
 
 
+def _id_list(ids) -> str:
+    """A DataIDList as a range where it is one (0x20..0x2F), else the 16 values."""
+    if ids is None:
+        return "?"
+    if all(b - a == 1 for a, b in zip(ids, ids[1:])):
+        return f"0x{ids[0]:02X}..0x{ids[-1]:02X}"
+    return ", ".join(f"0x{i:02X}" for i in ids)
+
+
 def protocol_table(db: cantools.database.can.Database) -> str:
     """Markdown table: one row per message (ID, name, direction, rate, E2E data ID, signals)."""
-    rows = ["| ID | frame | from → to | rate | E2E data ID | signals (besides `e2e_crc`, `e2e_counter`) |",
+    rows = ["| ID | frame | from → to | rate | E2E DataIDList | signals (besides `e2e_crc`, `e2e_counter`) |",
             "|---|---|---|---|---|---|"]
     for msg in sorted(db.messages, key=lambda m: m.frame_id):
         sender = SENDER.get(msg.name, "?")
         receiver = "RIG" if sender == "RTHS" else "RTHS"
         sigs = "; ".join(_signal(s) for s in msg.signals if s.name not in ("e2e_crc", "e2e_counter"))
         rows.append(f"| 0x{msg.frame_id:03X} | `{msg.name}` | {sender} → {receiver} | {_cycle(msg)} | "
-                    f"{_data_id(msg)} | {sigs} |")
+                    f"{_id_list(_data_ids(msg))} | {sigs} |")
     return "\n".join(rows) + "\n"

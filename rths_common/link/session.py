@@ -47,7 +47,7 @@ REFUSAL_NAME = {0: None, **{code: name for name, code in REFUSAL_CODE.items()}}
 
 def layout_description(db: Any) -> list[Any]:
     """Everything of ``db`` (a cantools database) that decides what the bits of a frame mean."""
-    from rths_common.link.codec import _data_id
+    from rths_common.link.codec import _data_ids
 
     out: list[Any] = []
     for msg in sorted(db.messages, key=lambda m: m.frame_id):
@@ -56,7 +56,8 @@ def layout_description(db: Any) -> list[Any]:
             choices = sorted((int(k), str(v)) for k, v in (s.choices or {}).items())
             sigs.append([s.name, s.start, s.length, s.byte_order, bool(s.is_signed), repr(float(s.scale)),
                          repr(float(s.offset)), repr(s.minimum), repr(s.maximum), s.unit or "", choices])
-        out.append([msg.name, msg.frame_id, bool(msg.is_extended_frame), msg.length, _data_id(msg), sigs])
+        ids = _data_ids(msg)
+        out.append([msg.name, msg.frame_id, bool(msg.is_extended_frame), msg.length, list(ids or ()), sigs])
     return out
 
 

@@ -68,12 +68,12 @@ BO_ 518 ODD_NoE2E: 8 RIG
  SG_ plain_sig : 0|16@1+ (1,0) [0|65535] "" RTHS
 '''
 ODD_ATTRIBUTES = '''
-BA_ "E2E_DataID" BO_ 512 33;
-BA_ "E2E_DataID" BO_ 513 34;
-BA_ "E2E_DataID" BO_ 514 35;
-BA_ "E2E_DataID" BO_ 515 36;
-BA_ "E2E_DataID" BO_ 516 37;
-BA_ "E2E_DataID" BO_ 517 38;
+BA_ "E2E_DataIDList" BO_ 512 "128,133,138,143,148,153,158,163,168,173,178,183,188,193,198,203";
+BA_ "E2E_DataIDList" BO_ 513 "144,149,154,159,164,169,174,179,184,189,194,199,204,209,214,219";
+BA_ "E2E_DataIDList" BO_ 514 "160,165,170,175,180,185,190,195,200,205,210,215,220,225,230,235";
+BA_ "E2E_DataIDList" BO_ 515 "176,181,186,191,196,201,206,211,216,221,226,231,236,241,246,251";
+BA_ "E2E_DataIDList" BO_ 516 "192,197,202,207,212,217,222,227,232,237,242,247,252,1,6,11";
+BA_ "E2E_DataIDList" BO_ 517 "208,213,218,223,228,233,238,243,248,253,2,7,12,17,22,27";
 VAL_ 513 odd_mode 0 "A" 1 "B" 7 "C" 20 "TOO_BIG" ;
 SIG_VALTYPE_ 515 fl_sig : 1;
 '''
@@ -100,7 +100,7 @@ def _user_signals(msg):
 
 
 def _compiled(db, msg, rx_ranges=()) -> CompiledMessage:
-    return CompiledMessage(msg, codec._data_id(msg) or 0, list(rx_ranges), E2E_CRC, E2E_COUNTER)
+    return CompiledMessage(msg, codec._data_ids(msg) or 0, list(rx_ranges), E2E_CRC, E2E_COUNTER)
 
 
 def _reference_encode(msg, values, counter):
@@ -108,7 +108,7 @@ def _reference_encode(msg, values, counter):
     data = dict(values)
     data[E2E_CRC] = 0
     data[E2E_COUNTER] = counter
-    return bytes(apply_profile2_crc(msg.encode(data, strict=True, padding=False), codec._data_id(msg) or 0))
+    return bytes(codec.apply_e2e(msg.encode(data, strict=True, padding=False), codec._data_ids(msg) or (0,) * 16))
 
 
 def _bits(values: dict) -> list:
@@ -118,14 +118,27 @@ def _bits(values: dict) -> list:
 
 # ------------------------------------------------------------------------------------ E2E CRC table
 def test_every_dbc_data_id_gets_a_crc_equal_to_cantools():
-    ids = sorted({codec._data_id(m) for m in ODD.messages if codec._data_id(m) is not None} | {0, 255})
-    assert {16, 17, 18, 19, 20} <= set(ids)
+    ids = sorted({i for m in ODD.messages if codec._data_ids(m) for i in codec._data_ids(m)} | {0, 255})
+    assert {0x10, 0x20, 0x30, 0x40, 0x50, 0x60, 0x80} <= set(ids)
     rng = random.Random(11)
     for data_id in ids:
         crc = profile2_crc8(data_id)
         for _ in range(200):
             payload = bytes(rng.randrange(256) for _ in range(8))
             assert crc(payload) == compute_profile2_crc(payload, data_id), (data_id, payload.hex())
+
+
+def test_each_message_of_ours_takes_the_data_id_of_its_counter_from_its_data_id_list():
+    rng = random.Random(12)
+    for msg in DB.messages:
+        ids = codec._data_ids(msg)
+        assert len(ids) == 16 and len(set(ids)) == 16  # a DataIDList, not one ID repeated
+        crc = profile2_crc8(ids)
+        for _ in range(400):
+            payload = bytes(rng.randrange(256) for _ in range(8))
+            assert crc(payload) == compute_profile2_crc(payload, ids[payload[1] & 0x0F]), (msg.name, payload.hex())
+    every = [i for m in DB.messages for i in codec._data_ids(m)]
+    assert len(set(every)) == len(every)  # no data ID shared by two messages or two counters
 
 
 @given(payload=st.binary(min_size=8, max_size=8), data_id=st.integers(0, 255))
@@ -298,7 +311,7 @@ def _make(db, pick, short, payload, how, counter):
     data = bytearray(short if how == 0 else payload[:msg.length])
     if how >= 3 and len(data) >= 2:  # a good CRC: the decode and the counter checks see this frame
         data[1] = (data[1] & 0xF0) | counter
-        data = apply_profile2_crc(bytes(data), codec._data_id(msg) or 0)
+        data = codec.apply_e2e(bytes(data), codec._data_ids(msg) or (0,) * 16)
     return can.Message(arbitration_id=msg.frame_id, data=bytes(data), is_extended_id=False,
                        is_remote_frame=how == 2 and counter == 0)
 
@@ -333,7 +346,7 @@ def test_a_value_in_range_but_not_in_the_value_table_is_out_of_range():
     for mode, kind in ((2, codec.OUT_OF_RANGE), (1, codec.VALID)):
         raw = bytearray(8)
         raw[1] = mode << 4
-        data = apply_profile2_crc(bytes(raw), codec._data_id(msg))
+        data = codec.apply_e2e(bytes(raw), codec._data_ids(msg))
         frame = can.Message(arbitration_id=msg.frame_id, data=bytes(data), is_extended_id=False)
         for link in (Link("RTHS", ODD), Link("RTHS", ODD, compiled=False)):
             assert link.classify(frame, 0).kind == kind, (mode, link.fallback_reasons.get(msg.name))

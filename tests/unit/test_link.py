@@ -103,13 +103,13 @@ def test_out_of_range_value_detected(db):
     data = bytearray(msg.encode({"e2e_crc": 0, "e2e_counter": 0, "command_mode": 1, "valve_cmd_v": 0,
                                  "cycle_count": 0, "session_id": 0}))
     data[2], data[3] = 0x00, 0x80  # valve_cmd_v raw = -32768
-    data = apply_profile2_crc(bytes(data), 17)
+    data = apply_profile2_crc(bytes(data), codec._data_ids(msg)[0])  # counter 0
     got = rig.classify(can.Message(arbitration_id=0x110, data=bytes(data), is_extended_id=False), 0)
     assert got.kind == codec.OUT_OF_RANGE and not got.usable
     status = db.get_message_by_name("RIG_Status")
     data = bytearray(status.encode({**VALUES["RIG_Status"], "e2e_crc": 0, "e2e_counter": 0}))
     data[1] = (data[1] & 0x0F) | (9 << 4)  # rig_state = 9: not in the value table
-    data = apply_profile2_crc(bytes(data), 19)
+    data = apply_profile2_crc(bytes(data), codec._data_ids(status)[0])
     assert ctrl.classify(can.Message(arbitration_id=0x130, data=bytes(data), is_extended_id=False), 0).kind \
         == codec.OUT_OF_RANGE
 

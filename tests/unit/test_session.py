@@ -40,7 +40,7 @@ def test_protocol_version_ignores_comments_and_re_saving_but_not_a_layout_change
     # the case: disp_m scaled x 10 on one side
     scaled = _dbc_with(tmp_path, "SG_ disp_m : 16|24@1- (1E-007,0)", "SG_ disp_m : 16|24@1- (1E-006,0)")
     assert protocol_version(load_database(scaled)) != v
-    moved = _dbc_with(tmp_path, 'BA_ "E2E_DataID" BO_ 288 18;', 'BA_ "E2E_DataID" BO_ 288 28;')
+    moved = _dbc_with(tmp_path, '"48,49,50,51,', '"49,48,50,51,')  # two data IDs of RIG_Feedback swapped
     assert protocol_version(load_database(moved)) != v
 
 
