@@ -170,9 +170,9 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
     out = Path(out_dir) if out_dir is not None else Path(f"demo-{time.strftime('%Y%m%d-%H%M%S')}")
     try:  # before anything starts: a folder that cannot be written is an error, not a traceback
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".rths-write-check"
-        probe.write_bytes(b"")
-        probe.unlink()
+        check_file = out / ".rths-write-check"
+        check_file.write_bytes(b"")
+        check_file.unlink()
     except OSError as err:
         from rths_common.errors import OutputError
 

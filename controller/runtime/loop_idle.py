@@ -81,8 +81,12 @@ class IdlePhases:
         """Check the whole chain without arming the rig: null commands only (the valve stays at null
         whatever the rig's state), for ``duration_s``; returns what was seen."""
         t0 = time.monotonic()
-        verdict = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None,
+        verdict = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None
+                                    or self.session.owned_by_other,
                                     self.cfg.safety.arm_timeout_s, None, "answer (no RIG_Feedback/RIG_Status)")
+        refused = self.session.check_before_arm(RIG_STATE_NAMES.get(self.rig_state, str(self.rig_state)))
+        if verdict is None and self.session.owned_by_other and refused is not None:
+            verdict = sf.Verdict(sf.STOP, *refused)  # an owned rig answers nobody's heartbeat
         answered_s = time.monotonic() - t0
         sent_before = self.link.stats.sent["RTHS_Command"]
         fb_before = self.link.stats.per_message["RIG_Feedback"][codec.VALID]

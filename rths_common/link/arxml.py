@@ -38,8 +38,11 @@ def _raw_limits(sig: Any) -> tuple[int, int]:
     return max(lo, lo_raw), min(hi, hi_raw)
 
 
-def _signal_elements(msg: Any) -> tuple[list[str], list[str], list[str], list[str], list[str]]:
-    mappings, isignals, syssignals, compu, base = [], [], [], [], []
+def _signal_elements(msg: Any) -> tuple[list[str], list[str], list[str], list[str]]:
+    mappings: list[str] = []
+    isignals: list[str] = []
+    syssignals: list[str] = []
+    compu: list[str] = []
     for sig in msg.signals:
         key = f"{msg.name}__{sig.name}"
         order = "MOST-SIGNIFICANT-BYTE-LAST" if sig.byte_order == "little_endian" else "MOST-SIGNIFICANT-BYTE-FIRST"
@@ -93,7 +96,7 @@ def _signal_elements(msg: Any) -> tuple[list[str], list[str], list[str], list[st
             </COMPU-SCALES>
           </COMPU-INTERNAL-TO-PHYS>
         </COMPU-METHOD>""")
-    return mappings, isignals, syssignals, compu, base
+    return mappings, isignals, syssignals, compu
 
 
 def _unit_name(unit: str | None) -> str:
@@ -138,7 +141,7 @@ def arxml_from_dbc(db: Any) -> str:
             </PDU-TO-FRAME-MAPPING>
           </PDU-TO-FRAME-MAPPINGS>
         </CAN-FRAME>""")
-        mappings, isig, ssig, cm, _ = _signal_elements(msg)
+        mappings, isig, ssig, cm = _signal_elements(msg)
         isignals.append(_package(f"ISignal_{msg.name}", isig))
         syssignals.append(_package(f"Signal_{msg.name}", ssig))
         compu += cm
