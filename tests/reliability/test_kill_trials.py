@@ -2,8 +2,8 @@
 
 Whatever happens, a rig that is still alive ends with its valve at null (state OFF or FAULT, coil
 current ~0), and the controller leaves a readable run folder (complete with metrics.json unless it
-was SIGKILLed). CI form: 4 trials (controller killed, rig killed, controller stopped, rig stopped);
-long form (``--long``): 20 trials cycling through all six actions. Moments are drawn from a seeded
+was SIGKILLed). CI form: 6 trials, one of each action (controller and rig killed, stopped and
+SIGTERMed); long form (``--long``): 20 trials cycling through all six actions. Moments are drawn from a seeded
 random source (``RTHS_RELIABILITY_SEED``, default 7), so a failing trial can be replayed.
 
 The controller's stall detectors are relaxed (50 cycles, 0.5 s) and a run that a stall stopped before
@@ -34,7 +34,7 @@ pytestmark = pytest.mark.reliability
 
 ACTIONS = (("controller", "kill"), ("rig", "kill"), ("controller", "stop"), ("rig", "stop"),
            ("controller", "term"), ("rig", "term"))
-CI_TRIALS, LONG_TRIALS = 4, 20
+CI_TRIALS, LONG_TRIALS = 6, 20  # CI: each action once, SIGTERM of either process included
 SEED = int(os.environ.get("RTHS_RELIABILITY_SEED", "7"))
 WATCHDOG_S = default_rig_config().safety.watchdog_timeout_s  # rig-sim default
 # RUNNING lasts ~4.5 s after ~0.4 s of arming and ramp; draw moments over the whole test and a bit after
