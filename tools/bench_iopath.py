@@ -172,7 +172,7 @@ def one_run(tree: Path, cycles: int, rt: bool) -> dict:
                 loop._record(sf.RUNNING, target, command, x_m, f_n, valve, age_s, fb_new, period, late, t0)
                 t5 = clock_ns()
                 times[j] = (t1 - t0, t2 - t1, t3 - t2, t5 - t4, t5 - t0 - (t4 - t3))
-            loop._send("RTHS_Control", {"control_request": 4})
+            loop._send("RTHS_Control", loop.session.control(4))
         finally:
             if setup is not None:
                 leave_realtime()
