@@ -92,6 +92,34 @@ def test_a_replayed_log_never_arms_or_moves_the_rig(hub_port, tmp_path):
     assert report["valve_current_a"] == 0.0
 
 
+def test_a_log_replayed_beside_a_live_run_is_refused_and_the_run_ends_done(hub_port, tmp_path):
+    rig = _rig()
+    try:
+        done, m = _controller(tmp_path / "earlier")
+    finally:
+        _stop(rig)
+    assert m.get("final_state") == "DONE", done.stderr[-2000:]
+    blf = Path(m["run_dir"]) / "can.blf"
+    rig, live, out = _running(tmp_path, (*RELAXED, "--set", "target.duration_s=20"), then_s=0.3,
+                              rig_args=("--report", "{out}/rig.json", "--watchdog", "2.0"))
+    try:  # the earlier run's log, both directions, at its pace, onto the bus of the live run
+        play = subprocess.run([sys.executable, "-m", "can.player", "-i", "remote", "-c", url(hub_port), str(blf)],
+                              capture_output=True, text=True, timeout=120)
+        stdout, _ = live.communicate(timeout=120)
+    finally:
+        _stop(rig)
+    assert play.returncode == 0, play.stderr[-2000:]
+    metrics = json.loads(stdout)
+    assert live.returncode == 0 and metrics["final_state"] == "DONE", metrics.get("abort_detail")
+    report = json.loads((out / "rig.json").read_text())
+    refused = report["session_refusals"]
+    sent = _controller_frames(blf)
+    # every command and control of the replay (the live run's 20 s outlast its ~10 s), at its first frame
+    assert refused["foreign_session"] == len(sent)
+    assert refused["stale_tick"] == refused["tick_jump"] == 0      # the live session's own stream
+    assert report["frames"]["classes"]["counter_repeat"] == 0      # the replay left its counters alone
+
+
 def test_a_controller_with_another_dbc_layout_is_refused_before_arming(hub_port, tmp_path):
     text = default_dbc_path().read_text()
     old = "SG_ disp_m : 16|24@1- (1E-007,0)"

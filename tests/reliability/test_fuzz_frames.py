@@ -73,10 +73,14 @@ def _check_counts(run, flood: dict, *, controller: bool = True) -> None:
             assert ctl_cls[cls] == flood["expected"]["RTHS"][cls], (cls, ctl_cls, flood["expected"]["RTHS"])
         assert rig_cls[cls] == flood["expected"]["RIG"][cls], (cls, rig_cls, flood["expected"]["RIG"])
     # the rig received every frame the controller sent (it was up before and after the controller),
-    # and nothing the flooder sent was taken for a good frame
+    # and nothing the flooder sent was taken for a good frame. The rig's session gate refuses some of
+    # the controller's frames before its link classifies them (a STOP repeated after the rig is OFF, the
+    # heartbeats of session 0 while a faulted rig still belongs to the session: docs/protocol.md
+    # "Sessions"); they are counted there instead
     ctl_sent = sum(m["frames"]["sent"].values())
-    assert rig_cls["valid"] + rig_cls["counter_jump"] + rig_cls["counter_repeat"] == ctl_sent
-    assert rig["frames"]["received_total"] == ctl_sent + flood["sent_total"]
+    refused = sum(rig["session_refusals"].values())
+    assert rig_cls["valid"] + rig_cls["counter_jump"] + rig_cls["counter_repeat"] + refused == ctl_sent
+    assert rig["frames"]["received_total"] + refused == ctl_sent + flood["sent_total"]
 
 
 @pytest.mark.timeout(1800)  # the long form floods for ~190 s in a lockstep run of ~400 s of rig time
