@@ -99,10 +99,16 @@ def test_a_log_replayed_beside_a_live_run_is_refused_and_the_run_ends_done(hub_p
     finally:
         _stop(rig)
     assert m.get("final_state") == "DONE", done.stderr[-2000:]
-    blf = Path(m["run_dir"]) / "can.blf"
+    # the earlier controller's frames only (what would drive a rig; a replayed rig log beside a live run
+    # feeds the live controller, which the sessions do not cover: docs/protocol.md "Sessions")
+    sent = _controller_frames(Path(m["run_dir"]) / "can.blf")
+    blf = tmp_path / "controller_only.blf"
+    with can.BLFWriter(str(blf)) as writer:
+        for frame in sent:
+            writer.on_message_received(frame)
     rig, live, out = _running(tmp_path, (*RELAXED, "--set", "target.duration_s=20"), then_s=0.3,
                               rig_args=("--report", "{out}/rig.json", "--watchdog", "2.0"))
-    try:  # the earlier run's log, both directions, at its pace, onto the bus of the live run
+    try:  # the earlier controller's frames, at their pace, onto the bus of the live run
         play = subprocess.run([sys.executable, "-m", "can.player", "-i", "remote", "-c", url(hub_port), str(blf)],
                               capture_output=True, text=True, timeout=120)
         stdout, _ = live.communicate(timeout=120)
@@ -113,7 +119,6 @@ def test_a_log_replayed_beside_a_live_run_is_refused_and_the_run_ends_done(hub_p
     assert live.returncode == 0 and metrics["final_state"] == "DONE", metrics.get("abort_detail")
     report = json.loads((out / "rig.json").read_text())
     refused = report["session_refusals"]
-    sent = _controller_frames(blf)
     # every command and control of the replay (the live run's 20 s outlast its ~10 s), at its first frame
     assert refused["foreign_session"] == len(sent)
     assert refused["stale_tick"] == refused["tick_jump"] == 0      # the live session's own stream
