@@ -70,9 +70,14 @@ class RigSession:
         self.refusals = {name: 0 for name in REFUSALS}
         self.last_refusal = 0
         self.news = True  # RIG_Session should go out (set on every change, cleared when sent)
+        self._command_id = link.frame_id("RTHS_Command")
+        self._peek_command = link.peeker("RTHS_Command", ("session_id", "cycle_count"))
 
     def admit(self, frame: Any, state: int, now_ns: int) -> bool:
         """Whether ``frame`` goes on to the link and the node (False: refused and counted)."""
+        if frame.arbitration_id == self._command_id:  # every cycle: no dict on the way
+            cmd = self._peek_command(frame)
+            return True if cmd is None else self._command(int(cmd[0]), int(cmd[1]), now_ns)
         seen = self.link.peek(frame)
         if seen is None:
             return True  # not ours to judge: the link classifies and counts it

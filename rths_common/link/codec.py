@@ -485,6 +485,37 @@ class Link:
             return None
         return None if values is None else (info.name, values)
 
+    def peeker(self, name: str, signals: tuple[str, ...]) -> Callable[[can.Message], tuple | None]:
+        """``peek(frame)``: :meth:`peek` specialised for message ``name``: the values of ``signals`` as
+        a tuple for an intact frame of that message, else ``None`` (nothing counted, nothing changed);
+        for the message checked on every command, without a dict on the way."""
+        info = self._by_name[name]
+        signals = tuple(signals)
+        comp = info.compiled
+        if comp is None or info.own:
+            def peek_general(frame: can.Message) -> tuple | None:
+                seen = self.peek(frame)
+                return None if seen is None or seen[0] != name else tuple(seen[1][s] for s in signals)
+
+            return peek_general
+        decode = comp.tuple_decoder(signals)
+        frame_id, length = info.frame_id, info.length
+
+        def peek(frame: can.Message) -> tuple | None:
+            if frame.arbitration_id != frame_id or frame.is_error_frame or frame.is_remote_frame \
+                    or frame.is_extended_id or frame.is_fd:
+                return None
+            data = frame.data
+            if len(data) != length or frame.dlc != length:
+                return None
+            try:
+                values = decode(data)  # False: CRC error, None: out of range
+            except Exception:  # noqa: BLE001 - classify() decides (and counts) what raises
+                return None
+            return values if values.__class__ is tuple else None
+
+        return peek
+
     # ---------------------------------------------------------------- freshness
     def age_s(self, name: str, now_ns: int) -> float:
         """Age of the newest usable frame of ``name``; ``inf`` if none has arrived."""

@@ -222,3 +222,32 @@ def test_cantools_reads_the_session_fields():
     data = ctl.encode({"e2e_crc": 0, "e2e_counter": 0, "control_request": 1, "session_id": 0xABCD,
                        "protocol_version": 0x1234, "challenge_echo": 0x00FF})
     assert ctl.decode(data)["session_id"] == 0xABCD and data[2:4] == b"\xcd\xab"
+
+
+def test_the_command_peeker_sees_what_peek_sees_and_counts_nothing():
+    import random
+
+    import can
+
+    from rths_common.link.codec import Link
+
+    ctrl, rig = Link("RTHS"), Link("RIG")
+    peek = rig.peeker("RTHS_Command", ("session_id", "cycle_count"))
+    rng = random.Random(5)
+    good = ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 2.0, "cycle_count": 77,
+                                        "session_id": 0xBEEF})
+    control = ctrl.encode("RTHS_Control", {"control_request": 1, "session_id": 1, "protocol_version": 2,
+                                           "challenge_echo": 3})
+    frames = [good, control]  # a control frame: intact, but another ID than the peeker's
+    for _ in range(300):
+        data = bytearray(good.data)
+        data[rng.randrange(8)] ^= 1 << rng.randrange(8)
+        frames.append(can.Message(arbitration_id=good.arbitration_id, data=bytes(data), is_extended_id=False))
+    frames.append(can.Message(arbitration_id=good.arbitration_id, data=bytes(good.data[:7]), is_extended_id=False))
+    before = rig.stats.as_dict()
+    for f in frames:
+        seen = rig.peek(f)
+        want = None if seen is None or seen[0] != "RTHS_Command" else (seen[1]["session_id"], seen[1]["cycle_count"])
+        assert peek(f) == want
+    assert peek(good) == (0xBEEF, 77)
+    assert rig.stats.as_dict() == before
