@@ -164,14 +164,16 @@ def test_rths_demo_real_time_end_to_end(tmp_path, hub_port):
     # --force: this tests the demo's pipeline; the machine check's verdict has its own tests
     proc = subprocess.run(program("rths") + ["demo", "--out", str(out), "--json", "--no-rt", "--force"],
                           capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout)
     assert Path(result["report"]).exists()
     assert len(result["cases"]) == 3
+    aborted = [c for c in result["cases"] if c["final_state"] != "DONE"]
+    # exit 0 only if every case ended DONE; else 1, and each aborted case named with its reason (issue 14)
+    assert proc.returncode == (1 if aborted else 0), proc.stderr[-3000:]
     for c in result["cases"]:
         assert (Path(c["run_dir"]) / "metrics.json").exists()
-        if c["final_state"] != "DONE":  # an aborted case must say why, in the printout and report
-            assert c["abort_reason"]
+    for c in aborted:  # an aborted case must say why, in the printout and report
+        assert c["abort_reason"] and f"case {c['label']!r} aborted ({c['abort_reason']}" in proc.stderr
     assert "rig simulator stopped" in proc.stderr
     assert result["rig_pids"]
     for pid in result["rig_pids"]:  # every rig process it started has gone
