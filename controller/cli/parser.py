@@ -81,7 +81,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
                         "stall:at_s=S,duration_s=S (no command, no feedback read for that long); "
                         "late_feedback:fraction=0.3,max_cycles=2,seed=N (feedback 1..max_cycles cycles "
                         "late); jitter:max_s=S,fraction=0.1,seed=N (cycles start up to max_s late); "
-                        "late_feedback and jitter also take at_s, duration_s. at_s is test time")
+                        "throttle:stall_s=S,period_s=0.1 (a stall every period, as a VM under a host "
+                        "CPU quota); late_feedback, jitter and throttle also take at_s, duration_s. "
+                        "at_s is test time")
     p.set_defaults(func=run.cmd_run)
 
     p = sub.add_parser(
@@ -136,11 +138,15 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     p.set_defaults(func=monitor.cmd_monitor)
 
     p = sub.add_parser(
-        "demo", help="the seed's virtual substructure test, without and with OSI, and one comparison report",
+        "demo", help="the seed's virtual substructure test: uncompensated, OSI as published, and ours",
         description="Start rig-sim (real time) on the embedded default bus, run the vRTHS partition "
-                    "under El Centro (100 %) uncompensated and with the OSI compensation (one run folder "
-                    "each), write DIR/report.html comparing them and print J1..J9 of both. The rig "
-                    "process is stopped at the end. With -i rigsim the rig runs in-process (lockstep).",
+                    "under El Centro (100 %) three times: uncompensated, with OSI as published (seed "
+                    "Eq. 3, no identification delay) and with OSI with the identification delay (ours); "
+                    "one run folder each, DIR/report.html comparing them (what differs between the "
+                    "cases and what each difference does), and J1..J9 of all three on the terminal. "
+                    "Before anything moves, a machine check says whether this machine holds the rate. "
+                    "The rig process is stopped at the end. With -i rigsim the rig runs in-process "
+                    "(lockstep: fast, deterministic).",
         parents=[*bus_common, par["json"]])
     p.add_argument("--out", "-o", metavar="DIR", help="output folder (default ./demo-<timestamp>)")
     p.add_argument("--no-rt", action="store_true",

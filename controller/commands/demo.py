@@ -8,7 +8,7 @@ cases and what each does) and the headline J1..J9 of the three cases:
 
 * uncompensated;
 * OSI as published (Nguyen & Dorka): K from seed Eq. 3 with the identified lag, n_u 6, λ 0.98, the
-  plain RLS, no identification delay, no filter, and only the two safeguards without which it
+  plain RLS, no identification delay, no filter, and only the three safeguards without which it
   diverges on this rig (``hybrid_vrths_elcentro_osi_as_published.toml`` names them);
 * OSI with the identification delay — our variant (K 2, D 15, 96 Hz notch, all safeguards).
 
@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controller.commands.demo_bus import check_bus_free
 from controller.commands.rigproc import start_rig, stop_rig
 from controller.reports.numbers import fmt_number
 from controller.runtime.safety import machine_caused_abort
@@ -132,7 +133,7 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
              say: Callable[[str], None] = lambda s: None, progress_factory=None, stop=None,
              cases: Sequence[DemoCase] = DEMO_CASES, overrides: dict[str, Any] | None = None,
              cpu: int | None = None, rig_cpu: int | None = None, probe: bool = True,
-             probe_duration_s: float = 2.0, force: bool = False) -> DemoResult:
+             probe_duration_s: float = 2.0, force: bool = False, check_bus: bool = False) -> DemoResult:
     """Run the demo; returns what it did (the CLI prints it).
 
     Parameters
@@ -158,6 +159,10 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
         ``label -> (callback, close)`` for a per-run progress display, optional.
     overrides:
         Extra dotted-key overrides applied to every test definition (tests shorten the record).
+    check_bus:
+        Before each rig starts, listen on the bus and refuse (:class:`BusInUseError`) if another rig
+        or controller is on it (the CLI sets it for a bus the user named; its default bus is private,
+        :mod:`controller.commands.demo_bus`).
     """
     from controller.commands.runner import run_test
     from controller.config.testdef import load_test
@@ -165,7 +170,15 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
 
     t0 = time.monotonic()
     out = Path(out_dir) if out_dir is not None else Path(f"demo-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
+    try:  # before anything starts: a folder that cannot be written is an error, not a traceback
+        out.mkdir(parents=True, exist_ok=True)
+        check_file = out / ".rths-write-check"
+        check_file.write_bytes(b"")
+        check_file.unlink()
+    except OSError as err:
+        from rths_common.errors import OutputError
+
+        raise OutputError(f"cannot write the demo's output folder {out}: {err.strerror or err}") from err
     inproc = spec.interface == "rigsim"
     common: dict[str, Any] = {"test.clock": "lockstep" if inproc else "realtime", "output.report": False,
                               **DEMO_SAFETY}
@@ -203,6 +216,8 @@ def run_demo(out_dir: Path | None, *, spec, bus_args: Sequence[str] = (), realti
             rig = None
             try:
                 if not inproc:  # a fresh rig per case: no state (or latched FAULT) carries over
+                    if check_bus:  # a bus the user named: start a rig only where nobody else is
+                        check_bus_free(spec)
                     rig = start_rig(rig_args, out / f"rig-sim-{i}-{attempt}.log", say, env=rig_env)
                     result.rig = f"rig-sim run (real time, one process per case) on {spec.describe()}"
                     result.rig_pids.append(rig.pid)
