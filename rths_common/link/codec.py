@@ -4,9 +4,11 @@ Both processes import this module; ``dbc/rths.dbc`` (installed as ``rths_dbc``) 
 layout lives. Encoding is strict (cantools checks every value against the DBC range). Receiving never
 raises: every frame lands in exactly one class of :data:`FRAME_CLASSES` and is counted.
 
-E2E profile 2 is defined by ``cantools.autosar`` (CRC-8/AUTOSAR over bytes 1..7 plus the message's data
-ID, which the DBC gives as the message attribute ``E2E_DataID``). The alive counter is the 4-bit signal
-``e2e_counter`` in the low nibble of byte 1, the CRC the signal ``e2e_crc`` in byte 0.
+E2E profile 2 is defined by ``cantools.autosar`` (CRC-8H2F over bytes 1..7 plus the data ID that the
+message's 16-entry DataIDList, the DBC attribute ``E2E_DataIDList``, gives for the alive counter:
+:mod:`rths_common.link.data_ids`). The alive counter is the 4-bit signal ``e2e_counter`` in the low
+nibble of byte 1, the CRC the signal ``e2e_crc`` in byte 0. :meth:`Link.peek` looks at a frame without
+classifying it (:mod:`rths_common.link.peek`).
 
 Per message, :class:`Link` compiles a codec from the DBC once (:mod:`rths_common.link.compiled`: shifts,
 masks and a CRC table, bit-exact to cantools and tested against it); a message it cannot compile
@@ -23,10 +25,11 @@ from typing import Any, Callable, Mapping
 
 import can
 import cantools
-from cantools.autosar import apply_profile2_crc, check_profile2_crc
 
 from rths_common.errors import DbcError
 from rths_common.link.compiled import CompiledMessage, describe_bad_value, unsupported_reason
+from rths_common.link.data_ids import _data_ids, apply_e2e, check_e2e  # noqa: F401 - re-exported
+from rths_common.link.peek import PeekMixin
 
 log = logging.getLogger(__name__)
 
@@ -99,34 +102,6 @@ def load_database(path: str | Path | None = None) -> cantools.database.can.Datab
     return db
 
 
-def _data_ids(msg: Any) -> tuple[int, ...] | None:
-    """The message's E2E profile 2 DataIDList: 16 data IDs indexed by the alive counter, from the DBC
-    attribute ``E2E_DataIDList`` ("16,17,..."); None if it has none."""
-    try:
-        listed = msg.dbc.attributes.get("E2E_DataIDList")
-    except AttributeError:
-        return None
-    if listed is None or not str(listed.value).strip():
-        return None
-    try:
-        ids = tuple(int(v, 0) for v in str(listed.value).replace(" ", "").split(","))
-    except ValueError:
-        raise ValueError(f"E2E_DataIDList {listed.value!r} is not a comma-separated list of integers") from None
-    if len(ids) != 16 or not all(0 <= i <= 255 for i in ids):
-        raise ValueError(f"expected an E2E_DataIDList of 16 data IDs in 0..255, got {listed.value!r}")
-    return ids
-
-
-def apply_e2e(payload: bytes | bytearray, data_ids: tuple[int, ...]) -> bytearray:
-    """cantools' ``apply_profile2_crc`` with the data ID the DataIDList gives for the payload's counter."""
-    return apply_profile2_crc(bytes(payload), data_ids[payload[1] & 0x0F])
-
-
-def check_e2e(payload: bytes | bytearray, data_ids: tuple[int, ...]) -> bool:
-    """cantools' ``check_profile2_crc`` with the data ID of the payload's counter."""
-    return bool(check_profile2_crc(bytes(payload), data_ids[payload[1] & 0x0F]))
-
-
 _Message = can.Message
 # python-can's documented parameter order, as far as the frames of this module need it: positional
 # arguments cost a third less than keywords; should a release change the order, keywords are used
@@ -194,7 +169,7 @@ class LinkStats:
         return {k: v for k, v in self.classes.items() if k != VALID}
 
 
-class Link:
+class Link(PeekMixin):
     """Encode outgoing and classify incoming frames for one node (``"RTHS"`` or ``"RIG"``).
 
     Parameters
@@ -456,65 +431,6 @@ class Link:
             return values if kind is VALID or kind is COUNTER_JUMP else kind
 
         return read
-
-    def peek(self, frame: can.Message) -> tuple[str, dict[str, float]] | None:
-        """Name and values of an intact frame that another node sent (right ID, length and CRC, values
-        in range), without counting it or touching the sequence state; ``None`` for any other frame.
-
-        The rig's session gate (:mod:`rig_sim.session`) looks at a command before :meth:`classify`
-        does, so that a frame it refuses leaves no trace in the alive-counter state of the session's
-        own stream; what it passes on is then classified (and counted) as usual."""
-        try:
-            if frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id or frame.is_fd:
-                return None
-            info = self._by_id.get(frame.arbitration_id)
-            data = frame.data
-            if info is None or info.own or len(data) != info.length or frame.dlc != info.length:
-                return None
-            comp = info.compiled
-            if comp is not None:
-                values = comp.decode(data) if comp.crc_ok(data) else None
-            elif check_e2e(data, info.data_ids):
-                values = info.msg.decode(bytes(data), decode_choices=False, scaling=True)
-                if any(not lo <= values[n] <= hi or (ch is not None and int(values[n]) not in ch)
-                       for n, lo, hi, ch in info.ranges):
-                    values = None
-            else:
-                values = None
-        except Exception:  # noqa: BLE001 - classify() decides (and counts) what raises
-            return None
-        return None if values is None else (info.name, values)
-
-    def peeker(self, name: str, signals: tuple[str, ...]) -> Callable[[can.Message], tuple | None]:
-        """``peek(frame)``: :meth:`peek` specialised for message ``name``: the values of ``signals`` as
-        a tuple for an intact frame of that message, else ``None`` (nothing counted, nothing changed);
-        for the message checked on every command, without a dict on the way."""
-        info = self._by_name[name]
-        signals = tuple(signals)
-        comp = info.compiled
-        if comp is None or info.own:
-            def peek_general(frame: can.Message) -> tuple | None:
-                seen = self.peek(frame)
-                return None if seen is None or seen[0] != name else tuple(seen[1][s] for s in signals)
-
-            return peek_general
-        decode = comp.tuple_decoder(signals)
-        frame_id, length = info.frame_id, info.length
-
-        def peek(frame: can.Message) -> tuple | None:
-            if frame.arbitration_id != frame_id or frame.is_error_frame or frame.is_remote_frame \
-                    or frame.is_extended_id or frame.is_fd:
-                return None
-            data = frame.data
-            if len(data) != length or frame.dlc != length:
-                return None
-            try:
-                values = decode(data)  # False: CRC error, None: out of range
-            except Exception:  # noqa: BLE001 - classify() decides (and counts) what raises
-                return None
-            return values if values.__class__ is tuple else None
-
-        return peek
 
     # ---------------------------------------------------------------- freshness
     def age_s(self, name: str, now_ns: int) -> float:
