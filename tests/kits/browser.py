@@ -92,7 +92,35 @@ class Chromium:
                 except subprocess.TimeoutExpired:
                     self.proc.kill()
                     self.proc.wait()
-            self._profile.cleanup()
+            self._end_group_and_remove_profile()
+
+    def _end_group_and_remove_profile(self) -> None:
+        """Chromium's helper processes (renderer, crashpad) outlive the main one for a moment and
+        keep writing into the profile: end the browser's process group, then remove the folder,
+        retrying while they let go of it (a loaded CI saw 'Directory not empty: Default')."""
+        import os
+        import shutil
+        import signal
+        import time
+
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        for _ in range(50):
+            try:
+                shutil.rmtree(self._profile.name)
+                break
+            except FileNotFoundError:
+                break
+            except OSError:
+                time.sleep(0.1)
+        else:
+            shutil.rmtree(self._profile.name, ignore_errors=True)
+        try:
+            self._profile.cleanup()  # detaches its finalizer; the folder is already gone
+        except OSError:
+            pass
 
 
 def group_cpu_s(pgid: int) -> float:
