@@ -106,7 +106,11 @@ def test_a_log_replayed_beside_a_live_run_is_refused_and_the_run_ends_done(hub_p
     with can.BLFWriter(str(blf)) as writer:
         for frame in sent:
             writer.on_message_received(frame)
-    rig, live, out = _running(tmp_path, (*RELAXED, "--set", "target.duration_s=20"), then_s=0.3,
+    # what is tested is the refusal of the replayed frames, not tracking: a loaded machine that stops the
+    # live run for 160 ms reaches the 10 mm tracking limit of this 10 mm sine (a fresh-clone CI did, at
+    # 10.0021 mm), so the limit is relaxed as in the reliability suite; the 80 mm displacement limit stays
+    rig, live, out = _running(tmp_path, (*RELAXED, "--set", "target.duration_s=20",
+                                         "--set", "safety.max_tracking_error_m=0.05"), then_s=0.3,
                               rig_args=("--report", "{out}/rig.json", "--watchdog", "2.0"))
     try:  # the earlier controller's frames, at their pace, onto the bus of the live run
         play = subprocess.run([sys.executable, "-m", "can.player", "-i", "remote", "-c", url(hub_port), str(blf)],
