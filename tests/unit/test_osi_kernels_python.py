@@ -1,0 +1,63 @@
+"""OSI's kernels (controller/compensation/_osi_kernels.py) run as plain Python against osi.py's numpy code.
+
+tests/unit/test_jit_kernels.py checks the compiled kernels against the numpy code, and skips where
+nothing is compiled (``RTHS_JIT=0``, no numba). This test runs the same kernel source uncompiled, so
+it runs everywhere, and a mutation tool that mutates the Python source (docs/mutation.md) sees each
+kernel line tested. The kernels sum in index order, the numpy code through OpenBLAS; the tolerance is
+the one test_jit_kernels.py derives: 1 nm on Δu and 1e-9 relative on the diagnostics.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.compensation.osi import OnlineSystemIdentification
+from rths_common import jit
+
+DT_S = 1e-3
+N_CYCLES = 4000  # the gate opens at ~0.3 s, the fit settles within 2 s; pure-Python kernels are slow
+
+
+def _case(n: int, seed: int, lag_steps: int = 14) -> tuple[np.ndarray, np.ndarray]:
+    """A 10 mm two-sine target and an actuator 14 ms late with a 3 % gain error and 5 µm noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * DT_S
+    target = 0.01 * np.sin(2 * np.pi * 1.1 * t) + 0.003 * np.sin(2 * np.pi * 4.7 * t + 0.3)
+    lagged = np.concatenate([np.zeros(lag_steps), target[:-lag_steps]])
+    return target, 0.97 * lagged + rng.normal(0.0, 5e-6, n)
+
+
+def _run(comp: OnlineSystemIdentification, target, measured, missing) -> tuple[np.ndarray, list[dict]]:
+    out = np.empty(len(target))
+    diags = []
+    for i, (u, m) in enumerate(zip(target, measured)):
+        out[i] = comp.step(float(u), math.nan if i in missing else float(m))
+        if i % 97 == 0:
+            diags.append(comp.diagnostics())
+    return out, diags
+
+
+@pytest.mark.parametrize("params", [dict(k_lag=2, id_delay=15, p0=100.0, velocity_notch_hz=94.0),
+                                    dict(k_lag=15, id_delay=15, normalize=False, gate_vel_m_per_s=0.0,
+                                         gate_disp_m=0.0)],
+                         ids=["demo", "as-published"])
+def test_python_kernels_equal_numpy(params, monkeypatch):
+    target, measured = _case(N_CYCLES, seed=3)
+    missing = set(range(2500, 2512)) | {3001}          # a feedback gap and a single NaN
+    with jit.off():
+        ref = OnlineSystemIdentification(DT_S, **params)
+    monkeypatch.setattr(jit, "kernel", lambda py_func, signature: py_func)
+    py = OnlineSystemIdentification(DT_S, **params)
+    assert py._k_update is not None and ref._k_update is None
+    out_py, d_py = _run(py, target, measured, missing)
+    out_ref, d_ref = _run(ref, target, measured, missing)
+    du_ref = out_ref - target
+    assert np.max(np.abs(du_ref)) > 1e-4, "the case must engage the compensation"
+    assert np.max(np.abs(out_py - out_ref)) <= 1e-9
+    for a, b in zip(d_py, d_ref):
+        for key in ("updates", "gated", "fallbacks", "healthy", "nan_inputs"):
+            assert a[key] == b[key], key
+        for key in ("theta_norm", "cov_trace", "est_delay_s", "delta_u_m", "gain"):
+            assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-15), key
