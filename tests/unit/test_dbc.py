@@ -164,3 +164,39 @@ def test_the_protocol_enums_are_the_dbc_value_tables():
             states.F_SENSOR, states.F_STOP, states.F_INTERNAL, states.F_LOCKSTEP) == tuple(range(1, 10))
     assert [fl(states.F_STROKE).name, fl(states.F_LOCKSTEP).name] == ["STROKE_LIMIT", "LOCKSTEP_TIMEOUT"]
     assert all(type(c) is int for c in (loop.RIG_FAULT, loop.REQ_STOP, states.F_WATCHDOG, node.REQ_RESET))
+
+
+def _edited_dbc(tmp_path, old: str, new: str, name: str = "edited.dbc", count: int = 1):
+    text = default_dbc_path().read_text()
+    assert text.count(old) >= 1, old
+    path = tmp_path / name
+    path.write_text(text.replace(old, new, count))
+    return path
+
+
+def test_the_dbc_is_read_as_dbc_whatever_the_file_is_called(tmp_path):
+    """A lab keeps its rig's DBC under any name (rig_v2.txt): the format is never guessed from it."""
+    from rths_common.link.codec import load_database
+
+    path = _edited_dbc(tmp_path, "BO_ ", "BO_ ", name="rig_v2.txt")
+    assert load_database(path).get_message_by_name("RIG_Feedback").frame_id == 288
+
+
+def test_overlapping_signals_are_refused(tmp_path):
+    """cantools' strict mode is what refuses a layout where two signals share bits: control_request
+    moved onto e2e_counter's bits would decode the counter as a request."""
+    from rths_common.errors import DbcError
+    from rths_common.link.codec import load_database
+
+    path = _edited_dbc(tmp_path, " SG_ control_request : 12|4@1+", " SG_ control_request : 10|4@1+")
+    with pytest.raises(DbcError, match="not a valid DBC file"):
+        load_database(path)
+
+
+def test_a_required_signal_missing_is_named(tmp_path):
+    from rths_common.errors import DbcError
+    from rths_common.link.codec import load_database
+
+    path = _edited_dbc(tmp_path, "control_request", "control_req", count=-1)  # its comment and values too
+    with pytest.raises(DbcError, match=r"message RTHS_Control lacks signal\(s\) control_request"):
+        load_database(path)

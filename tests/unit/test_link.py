@@ -142,3 +142,36 @@ def test_dbc_errors_name_the_file(tmp_path: Path):
     partial.write_text(text.replace("BO_ 288 RIG_Feedback", "BO_ 289 RIG_Feedbak"))
     with pytest.raises(DbcError, match="RIG_Feedback is missing"):
         load_database(partial)
+
+
+def test_age_of_the_newest_usable_frame(db):
+    """age_s is what the loop's feedback-age detector reads: inf before any frame, the time since the
+    newest usable one after, unchanged by a frame that is not usable (here a bad CRC)."""
+    ctrl, rig = _pair(db)
+    assert ctrl.age_s("RIG_Feedback", 10**9) == float("inf")
+    ctrl.classify(rig.encode("RIG_Feedback", VALUES["RIG_Feedback"]), 5_000_000)
+    assert ctrl.age_s("RIG_Feedback", 7_500_000) == pytest.approx(2.5e-3, rel=1e-12)
+    bad = rig.encode("RIG_Feedback", VALUES["RIG_Feedback"])
+    data = bytearray(bad.data)
+    data[0] ^= 0xFF
+    got = ctrl.classify(can.Message(arbitration_id=bad.arbitration_id, data=bytes(data), is_extended_id=False),
+                        6_000_000)
+    assert got.kind == codec.CRC_ERROR
+    assert ctrl.age_s("RIG_Feedback", 7_500_000) == pytest.approx(2.5e-3, rel=1e-12)
+    assert ctrl.age_s("RIG_Status", 7_500_000) == float("inf")
+
+
+@pytest.mark.parametrize("which", ["RIG_Feedback", None])
+def test_resync_forgets_the_counter_of_one_message_or_all(db, which):
+    """After resync a repeated counter is accepted as valid (the peer restarted), and the age is unknown."""
+    ctrl, rig = _pair(db)
+    frame = rig.encode("RIG_Feedback", VALUES["RIG_Feedback"])
+    status = rig.encode("RIG_Status", VALUES["RIG_Status"])
+    assert ctrl.classify(frame, 1_000_000).kind == codec.VALID
+    assert ctrl.classify(status, 1_000_000).kind == codec.VALID
+    assert ctrl.classify(frame, 2_000_000).kind == codec.COUNTER_REPEAT
+    ctrl.resync(which)
+    assert ctrl.age_s("RIG_Feedback", 3_000_000) == float("inf")
+    assert ctrl.classify(frame, 3_000_000).kind == codec.VALID
+    status_kind = ctrl.classify(status, 3_000_000).kind
+    assert status_kind == (codec.VALID if which is None else codec.COUNTER_REPEAT)

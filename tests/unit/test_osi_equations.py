@@ -204,3 +204,12 @@ def test_a_non_finite_model_output_is_dropped_at_once(targets):
     d = comp.diagnostics()
     assert d["fallbacks"] == 1.0 and d["healthy"] == 0.0 and d["gain"] == 0.0
     assert np.all(np.isfinite(comp._hist)) and np.all(np.isfinite(comp._theta_blend))
+
+
+@pytest.mark.parametrize("given", [None, 0, 7])
+def test_the_stale_feedback_limit_reaches_the_loop_as_configured(given):
+    """The loop asks the compensator how many repeated samples to pass as they are (docs/osi.md,
+    stale feedback); OSI answers its parameter, 2 by default."""
+    comp = create("osi", DT_S) if given is None else create("osi", DT_S, {"stale_cycles_passed": given})
+    got = comp.stale_cycles_passed()
+    assert type(got) is int and got == (2 if given is None else given)

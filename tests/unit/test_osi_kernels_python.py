@@ -61,3 +61,18 @@ def test_python_kernels_equal_numpy(params, monkeypatch):
             assert a[key] == b[key], key
         for key in ("theta_norm", "cov_trace", "est_delay_s", "delta_u_m", "gain"):
             assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-15), key
+
+
+@pytest.mark.parametrize("case", ["held", "tiny"])
+def test_python_kernels_hold_each_excitation_gate(case, monkeypatch):
+    """The kernel's copy of the excitation gates (test_osi_equations.py holds the numpy one): a target
+    held at 5 mm with the actuator 10 % short (no velocity, but a 0.5 mm error in the window) and a
+    0.1 mm, 5 Hz sine (velocity above the gate, amplitude below) identify nothing."""
+    monkeypatch.setattr(jit, "kernel", lambda py_func, signature: py_func)
+    t = np.arange(3000) * DT_S
+    target = np.full(t.size, 5e-3) if case == "held" else 1e-4 * np.sin(2 * np.pi * 5.0 * t)
+    comp = OnlineSystemIdentification(DT_S)
+    assert comp._k_update is not None
+    for x in target:
+        comp.step(float(x), float(x) * 0.9)
+    assert comp.diagnostics()["updates"] == 0.0 and comp.diagnostics()["gated"] == 1.0

@@ -20,8 +20,8 @@ DT_S = 1e-3
 
 def nominal(**over):
     """The keyword arguments of one healthy cycle, with ``over`` replacing some."""
-    kw = dict(cycle=7, feedback_new=True, feedback_age_s=0.001, measured_m=0.001, force_n=100.0,
-              target_m=0.001, command_m=0.001, valve_v=0.5, late=False, tracking=True, rig_fault=None)
+    kw = dict(cycle=7, feedback_new=True, feedback_age_s=0.001, measured_m=0.003, force_n=100.0,
+              target_m=0.003, command_m=0.003, valve_v=0.5, late=False, tracking=True, rig_fault=None)
     kw.update(over)
     return kw
 
@@ -170,6 +170,7 @@ def test_a_streak_of_late_cycles_stops_and_shorter_ones_are_indicated():
 def test_tracking_error_beyond_the_limit_stops_and_beyond_the_warn_level_is_indicated():
     m = monitor(max_tracking_error_m=0.01, tracking_warn_m=0.002)
     assert m.check(**nominal(target_m=0.002, measured_m=0.0)) is None
+    assert m.check(**nominal(target_m=-0.005, measured_m=-0.004)) is None    # the difference, not the sum
     v = m.check(**nominal(target_m=0.01, measured_m=0.0, cycle=8))
     assert (v.level, v.reason) == (INDICATE, "tracking_warn")
     assert v.detail == "tracking error 10.00 mm at cycle 8"
