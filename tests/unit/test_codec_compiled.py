@@ -417,6 +417,7 @@ def test_an_encoder_sends_what_encode_sends_and_raises_what_it_raises(db, name):
             assert (got.arbitration_id, got.is_extended_id, got.dlc, got.timestamp, got.channel,
                     got.is_rx, type(got.data)) == (want.arbitration_id, want.is_extended_id, want.dlc,
                                                    want.timestamp, want.channel, want.is_rx, type(want.data))
+            assert not (got.is_error_frame or got.is_remote_frame or want.is_error_frame or want.is_remote_frame)
         else:
             with pytest.raises(type(error)) as err:
                 encode(*(values[s] for s in order))

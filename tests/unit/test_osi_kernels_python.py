@@ -56,6 +56,7 @@ def test_python_kernels_equal_numpy(params, monkeypatch):
     du_ref = out_ref - target
     assert np.max(np.abs(du_ref)) > 1e-4, "the case must engage the compensation"
     assert np.max(np.abs(out_py - out_ref)) <= 1e-9
+    assert np.array_equal(py._P, py._P.T)                # kept exactly symmetric, as the numpy path keeps it
     for a, b in zip(d_py, d_ref):
         for key in ("updates", "gated", "fallbacks", "healthy", "nan_inputs"):
             assert a[key] == b[key], key
@@ -76,3 +77,20 @@ def test_python_kernels_hold_each_excitation_gate(case, monkeypatch):
     for x in target:
         comp.step(float(x), float(x) * 0.9)
     assert comp.diagnostics()["updates"] == 0.0 and comp.diagnostics()["gated"] == 1.0
+
+
+@pytest.mark.parametrize("theta_ab, want", [((0.5, 2.0), 4e-3 / 1.5), ((-1.0, 2.0), 0.0), ((0.0, 1e308), 0.0)],
+                         ids=["defined", "den-zero", "overflow"])
+def test_the_kernel_figures_give_the_identified_lead_and_zero_where_undefined(theta_ab, want):
+    """τ = Σb·K·dt / (1 + Σa) (docs/osi.md, diagnostics); 0 where 1 + Σa vanishes or τ overflows, so that
+    telemetry never holds a non-finite lead. Two groups of (a, b, c), K 2, dt 1 ms."""
+    from controller.compensation import _osi_kernels as kern
+
+    a, b = theta_ab
+    theta = np.array([a / 2, b / 2, 0.3, a / 2, b / 2, -0.1])
+    P = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    with np.errstate(over="ignore"):                    # |θ|² overflows in the last case: inf is its norm
+        norm, tr, delay = kern.figures(theta, P, 2, 2, DT_S)
+    assert norm == pytest.approx(float(np.linalg.norm(theta)), rel=1e-15)
+    assert tr == 21.0
+    assert isinstance(delay, float) and delay == pytest.approx(want, rel=1e-12)
