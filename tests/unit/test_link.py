@@ -175,3 +175,16 @@ def test_resync_forgets_the_counter_of_one_message_or_all(db, which):
     assert ctrl.classify(frame, 3_000_000).kind == codec.VALID
     status_kind = ctrl.classify(status, 3_000_000).kind
     assert status_kind == (codec.VALID if which is None else codec.COUNTER_REPEAT)
+
+
+def test_the_cycle_reader_counts_consecutive_frames_valid_and_a_gap_as_lost(db):
+    """Link.reader (the per-cycle fast path of classify): counters 0, 1, 2 are valid; 2 -> 5 is a jump
+    with two frames lost; the values of a jump are still used."""
+    ctrl, rig = _pair(db)
+    read = ctrl.reader("RIG_Feedback", ("disp_m", "force_n"))
+    frames = [rig.encode("RIG_Feedback", VALUES["RIG_Feedback"]) for _ in range(6)]
+    got = [read(frames[i], (k + 1) * 1_000_000) for k, i in enumerate((0, 1, 2, 5))]
+    assert all(isinstance(g, tuple) and g[0] == pytest.approx(0.0123, abs=1e-6) for g in got)
+    assert ctrl.stats.classes[codec.VALID] == 3
+    assert ctrl.stats.classes[codec.COUNTER_JUMP] == 1
+    assert ctrl.stats.lost_frames == 2

@@ -41,8 +41,9 @@ def _run(comp: OnlineSystemIdentification, target, measured, missing) -> tuple[n
 
 @pytest.mark.parametrize("params", [dict(k_lag=2, id_delay=15, p0=100.0, velocity_notch_hz=94.0),
                                     dict(k_lag=15, id_delay=15, normalize=False, gate_vel_m_per_s=0.0,
-                                         gate_disp_m=0.0)],
-                         ids=["demo", "as-published"])
+                                         gate_disp_m=0.0),
+                                    dict(k_lag=1, id_delay=15)],
+                         ids=["demo", "as-published", "k1"])
 def test_python_kernels_equal_numpy(params, monkeypatch):
     target, measured = _case(N_CYCLES, seed=3)
     missing = set(range(2500, 2512)) | {3001}          # a feedback gap and a single NaN
