@@ -213,3 +213,22 @@ def test_the_stale_feedback_limit_reaches_the_loop_as_configured(given):
     comp = create("osi", DT_S) if given is None else create("osi", DT_S, {"stale_cycles_passed": given})
     got = comp.stale_cycles_passed()
     assert type(got) is int and got == (2 if given is None else given)
+
+
+@pytest.mark.parametrize("reengage_s", [1.0, 0.5])
+def test_a_fallback_lasts_reengage_s_and_reengagements_stop_at_max_reengage(targets, reengage_s):
+    """docs/osi.md, fallback: after a fallback the compensator stays uncompensated for reengage_s (within
+    a cycle), then restarts identification, at most max_reengage (3) times. theta_max 1e-3 makes every
+    identified θ a fallback."""
+    comp = create("osi", DT_S, {"theta_max": 1e-3, "reengage_s": reengage_s})
+    plant = ToyActuator(DT_S)
+    healthy = []
+    for target in targets[0][:8000]:
+        plant.advance(comp.step(float(target), plant.measure()))
+        healthy.append(comp.diagnostics()["healthy"])
+    change = np.diff(np.array(healthy))
+    falls, rises = np.nonzero(change < 0)[0], np.nonzero(change > 0)[0]
+    assert len(rises) == 3 and len(falls) == 4
+    gaps = rises - falls[:3]
+    steps = round(reengage_s / DT_S)
+    assert np.all((gaps >= steps) & (gaps <= steps + 1)), gaps
