@@ -92,6 +92,6 @@ def test_the_kernel_figures_give_the_identified_lead_and_zero_where_undefined(th
     P = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
     with np.errstate(over="ignore"):                    # |θ|² overflows in the last case: inf is its norm
         norm, tr, delay = kern.figures(theta, P, 2, 2, DT_S)
-    assert norm == pytest.approx(float(np.linalg.norm(theta)), rel=1e-15)
+        assert norm == pytest.approx(float(np.linalg.norm(theta)), rel=1e-15)
     assert tr == 21.0
     assert isinstance(delay, float) and delay == pytest.approx(want, rel=1e-12)
