@@ -188,3 +188,31 @@ def test_the_cycle_reader_counts_consecutive_frames_valid_and_a_gap_as_lost(db):
     assert ctrl.stats.classes[codec.VALID] == 3
     assert ctrl.stats.classes[codec.COUNTER_JUMP] == 1
     assert ctrl.stats.lost_frames == 2
+
+
+def test_a_received_frame_carries_its_counter_and_no_loss(db):
+    ctrl, rig = _pair(db)
+    for k in range(3):
+        got = ctrl.classify(rig.encode("RIG_Feedback", VALUES["RIG_Feedback"]), (k + 1) * 1_000_000)
+        assert (got.kind, got.counter, got.lost) == (codec.VALID, k, 0)
+
+
+@pytest.mark.parametrize("path", ["classify", "reader"])
+def test_a_sender_silent_for_exactly_resync_after_s_is_not_yet_stale(db, path):
+    """resync_after_s (0.5 s) is the longest silence after which the counter still counts: a repeat after
+    exactly 0.5 s is a repeat, after 0.5 s + 1 ns any counter is accepted. classify and the cycle reader
+    draw that line at the same place."""
+    ctrl, rig = _pair(db)
+    frame = rig.encode("RIG_Feedback", VALUES["RIG_Feedback"])
+    if path == "classify":
+        def kind(t):
+            return ctrl.classify(frame, t).kind
+    else:
+        read = ctrl.reader("RIG_Feedback", ("disp_m",))
+
+        def kind(t):
+            got = read(frame, t)
+            return codec.VALID if isinstance(got, tuple) else got
+    assert kind(0) == codec.VALID
+    assert kind(500_000_000) == codec.COUNTER_REPEAT
+    assert kind(1_000_000_001) == codec.VALID
