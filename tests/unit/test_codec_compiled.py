@@ -435,3 +435,26 @@ def test_an_encoder_needs_each_value_signal_once(compiled):
                 ("command_mode", "valve_cmd_v", "cycle_count", E2E_COUNTER)]:
         with pytest.raises(ValueError, match="expected each of command_mode, valve_cmd_v, cycle_count"):
             link.encoder("RTHS_Command", bad)
+
+
+@pytest.mark.parametrize("data_id", [-1, 256])
+def test_an_e2e_data_id_outside_one_byte_is_refused(data_id):
+    from rths_common.link.e2e_table import profile2_tables
+
+    with pytest.raises(ValueError, match=f"expected an E2E data ID in 0..255, got {data_id}"):
+        profile2_tables(data_id)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_value_above_the_dbc_maximum_is_out_of_range(compiled):
+    """disp_m is [-0.5|0.5] m in the DBC but 24 bits of 0.1 µm wide (±0.84 m): +0.6 m with a valid CRC is
+    out of range on both decoding paths (the range check's upper bound; test_link.py has a lower one)."""
+    db = codec.load_database()
+    ctrl = codec.Link("RTHS", db, compiled=compiled)
+    msg = db.get_message_by_name("RIG_Feedback")
+    data = bytearray(msg.encode({"e2e_crc": 0, "e2e_counter": 0, "command_counter_echo": 0, "disp_m": 0.0,
+                                 "force_n": 0.0}))
+    data[2:5] = (6_000_000).to_bytes(3, "little")
+    frame = can.Message(arbitration_id=msg.frame_id, data=apply_profile2_crc(bytes(data), 18), is_extended_id=False)
+    assert msg.decode(frame.data, decode_choices=False)["disp_m"] == pytest.approx(0.6)
+    assert ctrl.classify(frame, 0).kind == codec.OUT_OF_RANGE

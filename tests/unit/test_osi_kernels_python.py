@@ -17,7 +17,10 @@ from controller.compensation.osi import OnlineSystemIdentification
 from rths_common import jit
 
 DT_S = 1e-3
-N_CYCLES = 4000  # the gate opens at ~0.3 s, the fit settles within 2 s; pure-Python kernels are slow
+N_CYCLES = 4000
+# (Σa, Σb) -> τ = Σb·K·dt / (1 + Σa) at K 2, dt 1 ms; 0 where 1 + Σa vanishes, |θ| overflows, or τ does
+LEAD_CASES = [((0.5, 2.0), 4e-3 / 1.5), ((-1.0, 2.0), 0.0), ((0.0, 1e308), 0.0), ((-1.0 + 1e-5, 5e306), 0.0)]
+LEAD_IDS = ["defined", "den-zero", "overflow", "lead-overflow"]  # the gate opens at ~0.3 s, the fit settles within 2 s; pure-Python kernels are slow
 
 
 def _case(n: int, seed: int, lag_steps: int = 14) -> tuple[np.ndarray, np.ndarray]:
@@ -80,8 +83,7 @@ def test_python_kernels_hold_each_excitation_gate(case, monkeypatch):
     assert comp.diagnostics()["updates"] == 0.0 and comp.diagnostics()["gated"] == 1.0
 
 
-@pytest.mark.parametrize("theta_ab, want", [((0.5, 2.0), 4e-3 / 1.5), ((-1.0, 2.0), 0.0), ((0.0, 1e308), 0.0)],
-                         ids=["defined", "den-zero", "overflow"])
+@pytest.mark.parametrize("theta_ab, want", LEAD_CASES, ids=LEAD_IDS)
 def test_the_kernel_figures_give_the_identified_lead_and_zero_where_undefined(theta_ab, want):
     """τ = Σb·K·dt / (1 + Σa) (docs/osi.md, diagnostics); 0 where 1 + Σa vanishes or τ overflows, so that
     telemetry never holds a non-finite lead. Two groups of (a, b, c), K 2, dt 1 ms."""
@@ -95,3 +97,13 @@ def test_the_kernel_figures_give_the_identified_lead_and_zero_where_undefined(th
         assert norm == pytest.approx(float(np.linalg.norm(theta)), rel=1e-15)
     assert tr == 21.0
     assert isinstance(delay, float) and delay == pytest.approx(want, rel=1e-12)
+
+
+@pytest.mark.parametrize("theta_ab, want", LEAD_CASES, ids=LEAD_IDS)
+def test_the_numpy_lead_is_the_same_formula(theta_ab, want):
+    """osi.py's own estimated_delay_s (RTHS_JIT=0, no numba) against the same cases as the kernel's."""
+    with jit.off():
+        comp = OnlineSystemIdentification(DT_S, k_lag=2, n_u=2)
+    a, b = theta_ab
+    comp._theta[:] = [[a / 2, b / 2, 0.3], [a / 2, b / 2, -0.1]]
+    assert comp.estimated_delay_s() == pytest.approx(want, rel=1e-12)
