@@ -17,10 +17,10 @@ from controller.compensation.osi import OnlineSystemIdentification
 from rths_common import jit
 
 DT_S = 1e-3
-N_CYCLES = 4000
+N_CYCLES = 4000  # the gate opens at ~0.3 s, the fit settles within 2 s; pure-Python kernels are slow
 # (Σa, Σb) -> τ = Σb·K·dt / (1 + Σa) at K 2, dt 1 ms; 0 where 1 + Σa vanishes, |θ| overflows, or τ does
 LEAD_CASES = [((0.5, 2.0), 4e-3 / 1.5), ((-1.0, 2.0), 0.0), ((0.0, 1e308), 0.0), ((-1.0 + 1e-5, 5e306), 0.0)]
-LEAD_IDS = ["defined", "den-zero", "overflow", "lead-overflow"]  # the gate opens at ~0.3 s, the fit settles within 2 s; pure-Python kernels are slow
+LEAD_IDS = ["defined", "den-zero", "overflow", "lead-overflow"]
 
 
 def _case(n: int, seed: int, lag_steps: int = 14) -> tuple[np.ndarray, np.ndarray]:
