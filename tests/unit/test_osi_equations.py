@@ -232,3 +232,16 @@ def test_a_fallback_lasts_reengage_s_and_reengagements_stop_at_max_reengage(targ
     gaps = rises - falls[:3]
     steps = round(reengage_s / DT_S)
     assert np.all((gaps >= steps) & (gaps <= steps + 1)), gaps
+
+
+@pytest.mark.parametrize("cutoff_hz", [20.0, 60.0])
+def test_the_velocity_low_pass_is_the_butterworth_of_its_parameter(cutoff_hz):
+    """velocity_filter_hz (docs/osi.md: the optional low-pass on v) builds scipy's 2nd-order Butterworth
+    at that cutoff for the compensator's dt_s: its response to noise equals scipy's to 1e-12."""
+    from scipy import signal
+
+    comp = create("osi", DT_S, {"velocity_filter_hz": cutoff_hz})
+    x = np.random.default_rng(4).normal(0.0, 1.0, 2000)
+    got = np.array([comp._vfilt.step(float(v)) for v in x])
+    want = signal.sosfilt(signal.butter(2, cutoff_hz, fs=1.0 / DT_S, output="sos"), x)
+    assert np.max(np.abs(got - want)) <= 1e-12
