@@ -14,9 +14,11 @@ import can
 import numpy as np
 
 from controller.reports.numbers import percentiles
+from controller.runtime.session import crc_hint
 from controller.runtime.timing import DeadlineClock
 from rths_common.errors import LinkTimeoutError
-from rths_common.link.codec import COUNTER_MODULO, Link
+from rths_common.link.codec import COUNTER_MODULO, NOT_FOR_US, Link
+from rths_common.link.session import TICK_MODULO
 
 
 @dataclass
@@ -34,7 +36,10 @@ class PingResult:
         return {
             "bus": bus, "sent": self.sent, "received": self.received, "lost": self.lost,
             "rtt_us": percentiles(self.rtt_us, ("p50", "p90", "p99", "max", "mean")),
-            "errors": self.link.stats.errors, "lost_frames_by_counter": self.link.stats.lost_frames,
+            # frames of our own node (a bus that loops them back, e.g. udp_multicast) are no errors
+            "errors": {k: v for k, v in self.link.stats.errors.items() if k != NOT_FOR_US},
+            "own_frames_heard": self.link.stats.classes[NOT_FOR_US],
+            "lost_frames_by_counter": self.link.stats.lost_frames,
             "late_sends": self.late_sends, "duration_s": self.duration_s,
             "interrupted": self.interrupted,
         }
@@ -44,18 +49,25 @@ def wait_for_rig(bus: can.BusABC, link: Link, timeout_s: float) -> None:
     """Probe every 20 ms until the rig answers, so that start-up order does not count as loss."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        bus.send(link.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": 0}))
+        bus.send(link.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": 0,
+                                                 "session_id": 0}))
         end = time.monotonic() + 0.02
         while time.monotonic() < end:
             frame = bus.recv(timeout=max(0.0, end - time.monotonic()))
             if frame is None:
                 continue
             rx = link.classify(frame, time.perf_counter_ns())
+            if rx.name == "RIG_Session" and rx.usable and int(rx.values["session_id"]) != 0:
+                owner = int(rx.values["session_id"])  # the rig answers no heartbeat while it is owned
+                raise LinkTimeoutError(f"rig owned by session 0x{owner:04x}: a test is running on it; "
+                                       "ping it when that test has ended")
             if rx.name == "RIG_Feedback" and rx.usable:
                 _drain(bus, link, 0.05)
                 link.reset_stats()  # count from a clean slate: probes are not part of the result
                 return
-    raise LinkTimeoutError(f"no RIG_Feedback within {timeout_s:g} s: is rig-sim running on this bus?")
+    raise LinkTimeoutError(f"no RIG_Feedback within {timeout_s:g} s: is rig-sim running on this bus?"
+                           + crc_hint(link))
+
 
 
 def _drain(bus: can.BusABC, link: Link, seconds: float) -> None:
@@ -110,7 +122,8 @@ def ping(bus: can.BusABC, link: Link, count: int, rate_hz: float, *, settle_s: f
     for k in range(count):
         if stop is not None and stop.is_set():
             break
-        msg = link.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": k})
+        msg = link.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": k % TICK_MODULO,
+                                              "session_id": 0})
         counter = msg.data[1] & 0x0F
         now = time.perf_counter_ns()
         bus.send(msg)

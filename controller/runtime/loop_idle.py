@@ -26,12 +26,15 @@ from controller.runtime.rig_values import (
     RIG_RUNNING,
     RIG_STATE_NAMES,
 )
+from controller.runtime.session import crc_hint
 from controller.runtime.timing import DeadlineClock
 from rths_common.link import codec
 
 if TYPE_CHECKING:
     from controller.config.testdef import TestConfig
     from controller.control.law import DisplacementLaw
+    from controller.runtime.session import ControllerSession
+    from controller.runtime.telemetry import RunFolder
 
 log = logging.getLogger("controller.runtime.loop")  # the loop's log: quiet_runs and users filter it
 
@@ -60,19 +63,30 @@ class IdlePhases:
         rig_state: int
         rig_first_fault: int
         rig_status_ns: int | None
+        fb_new: bool
+        cycle: int
+        safety: sf.SafetyMonitor
+        run: RunFolder
         hydraulics: dict[str, float]
+        session: ControllerSession
 
         def _send(self, name: str, values: dict[str, Any]) -> None: ...
         def _drain(self) -> None: ...
         def _set_state(self, state: str, **why: Any) -> None: ...
+        def _event(self, kind: str, **fields: Any) -> None: ...
+        def _one_cycle(self, state: str, j: int, fixed_target: float | None) -> sf.Verdict | None: ...
         def _cycle_io(self, valve_v: float, active: bool, echo_timeout_s: float | None = None) -> None: ...
 
     def dry_run(self, duration_s: float) -> dict[str, Any]:
         """Check the whole chain without arming the rig: null commands only (the valve stays at null
         whatever the rig's state), for ``duration_s``; returns what was seen."""
         t0 = time.monotonic()
-        verdict = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None,
+        verdict = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None
+                                    or self.session.owned_by_other,
                                     self.cfg.safety.arm_timeout_s, None, "answer (no RIG_Feedback/RIG_Status)")
+        refused = self.session.check_before_arm(RIG_STATE_NAMES.get(self.rig_state, str(self.rig_state)))
+        if verdict is None and self.session.owned_by_other and refused is not None:
+            verdict = sf.Verdict(sf.STOP, *refused)  # an owned rig answers nobody's heartbeat
         answered_s = time.monotonic() - t0
         sent_before = self.link.stats.sent["RTHS_Command"]
         fb_before = self.link.stats.per_message["RIG_Feedback"][codec.VALID]
@@ -103,9 +117,9 @@ class IdlePhases:
             if time.monotonic() > deadline:
                 return sf.Verdict(sf.STOP, "rig_not_ready",
                                   f"rig did not {what} within {timeout_s:g} s (rig state "
-                                  f"{RIG_STATE_NAMES.get(self.rig_state, self.rig_state)})")
+                                  f"{RIG_STATE_NAMES.get(self.rig_state, self.rig_state)})" + crc_hint(self.link))
             if request is not None and time.monotonic() - last_req > 0.05:
-                self._send("RTHS_Control", {"control_request": request})
+                self._send("RTHS_Control", self.session.control(request))
                 last_req = time.monotonic()
             if not self.lockstep:
                 self._drain()
@@ -118,16 +132,24 @@ class IdlePhases:
                                   f"while {what}; reset the rig first (rths run --reset-rig)")
         return None
 
+    def _answered(self) -> bool:
+        """The rig's status and session are known, and it answers (or belongs to another session)."""
+        return self.rig_status_ns is not None and self.session.seen and (
+            self.fb_ns is not None or self.session.owned_by_other)
+
     def _connect_and_arm(self) -> sf.Verdict | None:
         t = self.cfg.safety.arm_timeout_s
-        v = self._idle_cycles(lambda: self.fb_ns is not None and self.rig_status_ns is not None, t,
-                              None, "answer (no RIG_Feedback/RIG_Status)")
+        v = self._idle_cycles(self._answered, t, None, "answer (no RIG_Feedback/RIG_Status/RIG_Session)")
         if v is not None:
             return v
         if self.rig_state == RIG_FAULT and self.reset_rig:
-            v = self._idle_cycles(lambda: self.rig_state == RIG_OFF, t, REQ_RESET, "reset its fault")
+            v = self._idle_cycles(lambda: self.rig_state == RIG_OFF and not self.session.owned_by_other, t,
+                                  REQ_RESET, "reset its fault")
             if v is not None:
                 return v
+        refused = self.session.check_before_arm(RIG_STATE_NAMES.get(self.rig_state, str(self.rig_state)))
+        if refused is not None and self.rig_state != RIG_FAULT:  # FAULT: the reset advice below
+            return sf.Verdict(sf.STOP, *refused)
         if self.rig_state == RIG_RUNNING:  # left running by someone else: bring it to ARMED first
             v = self._idle_cycles(lambda: self.rig_state == RIG_ARMED, t, REQ_HOLD, "hold")
             if v is not None:
@@ -138,6 +160,24 @@ class IdlePhases:
                 return v
         self._set_state(sf.ARMED)
         return self._idle_cycles(lambda: self.rig_state == RIG_RUNNING, t, REQ_RUN, "start running")
+
+    def _ramp_out_unrecorded(self, from_m: float, home_m: float, n: int) -> sf.Verdict:
+        """The run folder stopped taking writes (disk full, I/O error): ramp out to the start position
+        as at the end of a test, under the same checks, then stop with ``write_error``; the folder keeps
+        what was written before (the files are appended chunk by chunk)."""
+        err = self.run.write_error
+        why = getattr(err, "strerror", None) or str(err)
+        log.error("cannot write the run folder %s (%s): ramping out", self.run.path, why)
+        self._set_state(sf.RAMP_OUT, reason="write_error")
+        for j in range(n):
+            target = from_m + (home_m - from_m) * (0.5 - 0.5 * math.cos(math.pi * (j + 1) / n))
+            verdict = self._one_cycle(sf.RAMP_OUT, j, target)
+            if verdict is not None:
+                return verdict
+        return sf.Verdict(sf.STOP, "write_error",
+                          f"cannot write the run folder {self.run.path} ({why}) at cycle {self.cycle}: ramped "
+                          f"out to the start position; the folder keeps the {self.run.telemetry.total} "
+                          f"telemetry rows written before")
 
     def _finish(self) -> None:
         self._set_state(sf.DONE)
@@ -150,19 +190,42 @@ class IdlePhases:
         alive = self.fb_ns is not None and (time.perf_counter_ns() - self.fb_ns) * 1e-9 < 0.05
         if alive and verdict.reason not in ("rig_fault", "feedback_timeout", "non_finite") \
                 and math.isfinite(self.fb_disp_m):
-            # graded stop: hold the current position under control, then valve null
-            hold_at = self.fb_disp_m
-            clock = DeadlineClock(self.dt_s)
-            clock.start()
-            for _ in range(int(round(self.cfg.safety.hold_s / self.dt_s))):
-                if not self.lockstep:
-                    self._drain()
-                    clock.wait()
-                x = self.fb_disp_m
-                valve = self.law.step(hold_at, x, self.fb_force_n) if math.isfinite(x) else 0.0
-                self._cycle_io(valve, active=True)
+            self._hold(self.fb_disp_m)
         self._release(REQ_HOLD)
         self._release(REQ_STOP)
+
+    def _hold(self, hold_at_m: float) -> None:
+        """Graded stop: hold ``hold_at_m`` under closed-loop control for ``hold_s``, then valve null.
+
+        Every cycle of the hold goes through the same safety checks as the test's own cycles (feedback
+        fresh and in time, finite, displacement and force limits, the E2E error rate, the rig's state,
+        and the hold's own tracking: the measured position against the position held). Any STOP
+        verdict cuts to valve null at once: the abort may have been caused by the measurement itself
+        (a force limit, a corrupted stream), and a closed loop on a bad measurement is what must not go on.
+        """
+        clock = DeadlineClock(self.dt_s)
+        clock.start()
+        for _ in range(int(round(self.cfg.safety.hold_s / self.dt_s))):
+            if not self.lockstep:
+                self._drain()
+                clock.wait()
+            x, f_n = self.fb_disp_m, self.fb_force_n
+            fresh = self.fb_new or self.lockstep  # lockstep: the reply to the last command, waited for
+            self.fb_new = False
+            age_s = 0.0 if self.lockstep or self.fb_ns is None else (time.perf_counter_ns() - self.fb_ns) * 1e-9
+            valve = self.law.step(hold_at_m, x, f_n) if math.isfinite(x) else 0.0
+            verdict = self.safety.check(
+                cycle=self.cycle, feedback_new=fresh, feedback_age_s=age_s, measured_m=x, force_n=f_n,
+                target_m=hold_at_m, command_m=hold_at_m, valve_v=valve, late=False, tracking=True,
+                rig_fault=FAULT_NAMES.get(self.rig_first_fault, "?") if self.rig_state == RIG_FAULT else None)
+            if verdict is not None and verdict.level == sf.STOP:
+                log.error("abort hold cut to valve null: %s", verdict.detail)
+                self._event("hold_cut", reason=verdict.reason, detail=verdict.detail)
+                return
+            self._cycle_io(valve, active=True)
+            if self.lockstep and not self.fb_new:
+                self._event("hold_cut", reason="feedback_timeout", detail="no reply in lockstep during the hold")
+                return
 
     def _release(self, request: int) -> None:
         """Valve null and a rig request, a few periods of null commands so the rig sees both."""
@@ -170,7 +233,7 @@ class IdlePhases:
         clock.start()
         for i in range(20):
             if i % 5 == 0:
-                self._send("RTHS_Control", {"control_request": request})
+                self._send("RTHS_Control", self.session.control(request))
             if not self.lockstep:
                 self._drain()
             try:

@@ -4,9 +4,11 @@ Both processes import this module; ``dbc/rths.dbc`` (installed as ``rths_dbc``) 
 layout lives. Encoding is strict (cantools checks every value against the DBC range). Receiving never
 raises: every frame lands in exactly one class of :data:`FRAME_CLASSES` and is counted.
 
-E2E profile 2 is defined by ``cantools.autosar`` (CRC-8/AUTOSAR over bytes 1..7 plus the message's data
-ID, which the DBC gives as the message attribute ``E2E_DataID``). The alive counter is the 4-bit signal
-``e2e_counter`` in the low nibble of byte 1, the CRC the signal ``e2e_crc`` in byte 0.
+E2E profile 2 is defined by ``cantools.autosar`` (CRC-8H2F over bytes 1..7 plus the data ID that the
+message's 16-entry DataIDList, the DBC attribute ``E2E_DataIDList``, gives for the alive counter:
+:mod:`rths_common.link.data_ids`). The alive counter is the 4-bit signal ``e2e_counter`` in the low
+nibble of byte 1, the CRC the signal ``e2e_crc`` in byte 0. :meth:`Link.peek` looks at a frame without
+classifying it (:mod:`rths_common.link.peek`).
 
 Per message, :class:`Link` compiles a codec from the DBC once (:mod:`rths_common.link.compiled`: shifts,
 masks and a CRC table, bit-exact to cantools and tested against it); a message it cannot compile
@@ -23,10 +25,11 @@ from typing import Any, Callable, Mapping
 
 import can
 import cantools
-from cantools.autosar import apply_profile2_crc, check_profile2_crc
 
 from rths_common.errors import DbcError
 from rths_common.link.compiled import CompiledMessage, describe_bad_value, unsupported_reason
+from rths_common.link.data_ids import _data_ids, apply_e2e, check_e2e  # noqa: F401 - re-exported
+from rths_common.link.peek import PeekMixin
 
 log = logging.getLogger(__name__)
 
@@ -49,14 +52,15 @@ COUNTER_MODULO = 16
 
 # The protocol this program speaks: message name -> signals it must define.
 REQUIRED = {
-    "RTHS_Control": ("control_request",),
-    "RTHS_Command": ("command_mode", "valve_cmd_v", "cycle_count"),
+    "RTHS_Control": ("control_request", "session_id", "protocol_version", "challenge_echo"),
+    "RTHS_Command": ("command_mode", "valve_cmd_v", "cycle_count", "session_id"),
     "RIG_Feedback": ("command_counter_echo", "disp_m", "force_n"),
     "RIG_Status": ("rig_state", "first_fault", "rx_error_count", "rig_time_s"),
     "RIG_Hydraulics": ("p_a_pa", "p_b_pa", "supply_pa", "valve_current_a"),
+    "RIG_Session": ("session_id", "protocol_version", "challenge", "last_refusal"),
 }
 SENDER = {"RTHS_Control": "RTHS", "RTHS_Command": "RTHS", "RIG_Feedback": "RIG", "RIG_Status": "RIG",
-          "RIG_Hydraulics": "RIG"}
+          "RIG_Hydraulics": "RIG", "RIG_Session": "RIG"}
 
 
 def default_dbc_path() -> Path:
@@ -89,17 +93,13 @@ def load_database(path: str | Path | None = None) -> cantools.database.can.Datab
             raise DbcError(f"{path}: message {name} lacks signal(s) {', '.join(missing)}")
         if msg.length != 8:
             raise DbcError(f"{path}: message {name} must be 8 bytes, is {msg.length}")
-        if _data_id(msg) is None:
-            raise DbcError(f"{path}: message {name} has no E2E_DataID attribute")
+        try:
+            ids = _data_ids(msg)
+        except ValueError as err:
+            raise DbcError(f"{path}: message {name}: {err}") from None
+        if ids is None:
+            raise DbcError(f"{path}: message {name} has no E2E_DataIDList attribute")
     return db
-
-
-def _data_id(msg: Any) -> int | None:
-    try:
-        attr = msg.dbc.attributes.get("E2E_DataID")
-    except AttributeError:
-        return None
-    return None if attr is None else int(attr.value)
 
 
 _Message = can.Message
@@ -135,7 +135,7 @@ class Received:
 @dataclass(slots=True)
 class _MsgInfo:
     msg: Any
-    data_id: int
+    data_ids: tuple[int, ...]
     ranges: list[tuple[str, float, float, frozenset[int] | None]]
     own: bool  # sent by this node: classified not_for_us on receipt
     # cantools' name/frame_id/length are properties: read once, not per frame
@@ -169,7 +169,7 @@ class LinkStats:
         return {k: v for k, v in self.classes.items() if k != VALID}
 
 
-class Link:
+class Link(PeekMixin):
     """Encode outgoing and classify incoming frames for one node (``"RTHS"`` or ``"RIG"``).
 
     Parameters
@@ -198,7 +198,10 @@ class Link:
         #: messages that go through cantools instead of the compiled codec, and why
         self.fallback_reasons: dict[str, str] = {}
         for msg in self.db.messages:
-            data_id = _data_id(msg)
+            try:
+                data_ids = _data_ids(msg)
+            except ValueError:
+                data_ids = None  # load_database refuses such a file; a database built otherwise: 0
             ranges = []
             for sig in msg.signals:
                 if sig.name in (E2E_CRC, E2E_COUNTER):
@@ -210,14 +213,12 @@ class Link:
                 hi = math.inf if sig.maximum is None else float(sig.maximum) + slack
                 choices = frozenset(int(k) for k in sig.choices) if sig.choices else None
                 ranges.append((sig.name, lo, hi, choices))
-            info = _MsgInfo(msg, data_id if data_id is not None else 0, ranges, SENDER.get(msg.name) == node,
+            info = _MsgInfo(msg, data_ids if data_ids is not None else (0,) * 16, ranges, SENDER.get(msg.name) == node,
                             msg.name, msg.frame_id, msg.length)
             reason = (unsupported_reason(msg, E2E_CRC, E2E_COUNTER) if compiled
                       else "compiled codec switched off")
-            if reason is None and not 0 <= info.data_id <= 255:
-                reason = f"E2E data ID {info.data_id} is not one byte"
             if reason is None:
-                info.compiled = CompiledMessage(msg, info.data_id, ranges, E2E_CRC, E2E_COUNTER)
+                info.compiled = CompiledMessage(msg, info.data_ids, ranges, E2E_CRC, E2E_COUNTER)
             else:
                 self.fallback_reasons[msg.name] = reason
                 log.debug("message %s is encoded and decoded by cantools: %s", msg.name, reason)
@@ -265,7 +266,7 @@ class Link:
             if detail is not None:  # same exception, a message that names signal, value and range
                 err.args = (f"message {info.msg.name}: {detail} ({err})",)
             raise
-        return apply_profile2_crc(payload, info.data_id)
+        return apply_e2e(payload, info.data_ids)
 
     def encoder(self, name: str, signals: tuple[str, ...]) -> Callable[..., can.Message]:
         """``encode(*values)``: :meth:`encode` of message ``name`` with the values of ``signals`` given
@@ -341,7 +342,7 @@ class Link:
                 return Received(OUT_OF_RANGE, name)
         else:
             data = bytes(data)
-            if not check_profile2_crc(data, info.data_id):
+            if not check_e2e(data, info.data_ids):
                 return Received(CRC_ERROR, name)
             values = info.msg.decode(data, decode_choices=False, scaling=True)
             for sig_name, lo, hi, choices in info.ranges:

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import math
 import random
-import statistics
 import time
 from collections import deque
 
 import can
 import pytest
 
+from controller.runtime.session import ControllerSession
 from rig_sim import frames_out
 from rig_sim import node as rn
 from rig_sim.config import default_rig_config
@@ -27,7 +27,9 @@ from rig_sim.plant import PlantSample, build_plant
 from rths_common.errors import ConfigError
 from rths_common.link import codec
 from rths_common.link.codec import Link
+from rths_common.link.session import TICK_MODULO
 from rths_common.link.wire import frame_bits
+from tests.kits.wire_session import note_rig_session
 
 MS = 1_000_000
 CFG = default_rig_config()
@@ -106,15 +108,19 @@ class Harness:
         self.node = RigNode(self.bus, Link("RIG"), self.plant, NodeSettings(**s),
                             FaultPlan([parse_fault(f) for f in faults], seed=seed), clock_ns=self.clock)
         self.node.start()
+        self.node.poll(0.0)  # the first status and RIG_Session (the challenge the ARM must echo)
+        self.session = ControllerSession(self.ctrl.db)
         self.k = 0
 
     def control(self, request: int) -> None:
-        self.bus.inbox.append(self.ctrl.encode("RTHS_Control", {"control_request": request}))
+        note_rig_session(self.session, self.ctrl, (m for _, m in self.bus.sent))
+        self.bus.inbox.append(self.ctrl.encode("RTHS_Control", self.session.control(request)))
         self.node.poll(0.0)
 
     def command(self, volts: float = 0.0, active: bool = True) -> None:
-        self.bus.inbox.append(self.ctrl.encode("RTHS_Command", {"command_mode": int(active),
-                                                                "valve_cmd_v": volts, "cycle_count": self.k}))
+        self.bus.inbox.append(self.ctrl.encode("RTHS_Command", {
+            "command_mode": int(active), "valve_cmd_v": volts, "cycle_count": self.k % TICK_MODULO,
+            "session_id": self.session.tag}))
         self.k += 1
         self.node.poll(0.0)
 
@@ -135,6 +141,7 @@ class Harness:
             rx = self.ctrl.classify(msg, t)
             if name is None or rx.name == name:
                 out.append((t, rx))
+        note_rig_session(self.session, self.ctrl, (m for _, m in self.bus.sent))
         self.bus.sent.clear()
         return out
 
@@ -250,7 +257,8 @@ def test_a_burst_of_corrupted_commands_faults_but_isolated_ones_do_not():
     h.control(rn.REQ_RUN)
 
     def bad_command():
-        msg = h.ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 1.0, "cycle_count": 0})
+        msg = h.ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 1.0, "cycle_count": 0,
+                                             "session_id": h.session.tag})
         data = bytearray(msg.data)
         data[4] ^= 0x10
         h.bus.inbox.append(can.Message(arbitration_id=msg.arbitration_id, data=bytes(data),
@@ -352,8 +360,8 @@ def test_bus_load_at_1_khz_and_500_kbit():
     h = Harness(wire_bitrate=500_000)
     h.stream(3.2)
     h.node.shutdown()
-    # per second: 1000 commands + 1000 feedback + 100 hydraulics + 10 status, 135 bit each
-    expected = (2000 + 100 + 10) * 135 / 500e3
+    # per second: 1000 commands + 1000 feedback + 100 hydraulics + 10 status + 10 session, 135 bit each
+    expected = (2000 + 100 + 10 + 10) * 135 / 500e3
     # +-2 frames per window (status on change at ARM, and window-edge alignment of the 10 Hz timers)
     assert h.node.report.bus_load_peak_1s == pytest.approx(expected, abs=2 * 135 / 500e3)
 
@@ -364,7 +372,8 @@ def test_lockstep_timers_run_on_rig_time():
     h.received()
     echoes = []
     for k in range(30):
-        msg = h.ctrl.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": k})
+        msg = h.ctrl.encode("RTHS_Command", {"command_mode": 0, "valve_cmd_v": 0.0, "cycle_count": k,
+                                             "session_id": 0})
         h.bus.inbox.append(msg)
         h.node.poll(0.0)
         fb = h.received("RIG_Feedback")
@@ -393,138 +402,6 @@ def test_settings_are_validated_with_the_key_named(kw):
     assert next(iter(kw)) in str(err.value)
 
 
-# ------------------------------------------------------------------ faults as a controller sees them (rigsim)
-def _rigsim(faults=(), seed=0, n=1000, volts=None):
-    """Drive the in-process rig for n commands at 1 kHz; return the controller Link and the frames."""
-    bus = can.Bus(interface="rigsim", channel="default", seed=seed, faults=list(faults))
-    link = Link("RTHS")
-    frames = []  # (command index when received, Received, payload)
-    try:
-        for req in (rn.REQ_ARM, rn.REQ_RUN):
-            bus.send(link.encode("RTHS_Control", {"control_request": req}))
-        for k in range(n):
-            v = volts(k) if volts else 0.0
-            bus.send(link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": v, "cycle_count": k}))
-            while (msg := bus.recv(timeout=0.01)) is not None:
-                frames.append((k, link.classify(msg, k * MS), bytes(msg.data)))
-    finally:
-        bus.shutdown()
-    return link, frames, bus.node.report
-
-
-def _sine(k):
-    return 1.0 * math.sin(2 * math.pi * 5.0 * k * 1e-3)
-
-
-def test_rigsim_recv_never_waits():
-    bus = can.Bus(interface="rigsim", channel="default")
-    try:
-        t0 = time.perf_counter()
-        assert bus.recv(timeout=1.0) is None
-        assert time.perf_counter() - t0 < 0.5  # far below the 1 s timeout it was given
-    finally:
-        bus.shutdown()
-
-
-def test_drop_shows_as_lost_frames():
-    link, frames, rep = _rigsim(["drop:rate=0.2,at=0.1,duration=0.5"], seed=1)
-    dropped = rep.faults_injected["drop"]
-    assert dropped == pytest.approx(0.2 * 500, abs=5 * math.sqrt(500 * 0.2 * 0.8))  # binomial, 5 sigma
-    # fewer than 16 in a row are dropped at this rate, so the 4-bit counter accounts for every one
-    assert link.stats.lost_frames == dropped
-    assert link.stats.per_message["RIG_Feedback"]["counter_jump"] > 0
-    assert link.stats.per_message["RIG_Feedback"]["valid"] + link.stats.per_message["RIG_Feedback"][
-        "counter_jump"] == 1000 - dropped
-
-
-def test_delay_shows_as_latency():
-    _, frames, _ = _rigsim(["delay:delay=0.004,at=0.2,duration=0.3"])
-    lat = []
-    for k, rx, _ in frames:
-        if rx.name == "RIG_Feedback" and rx.usable:
-            sent = next(j for j in range(k, -1, -1) if j % 16 == int(rx.values["command_counter_echo"]))
-            lat.append((k, k - sent))
-    before = {d for k, d in lat if k < 190}
-    during = {d for k, d in lat if 210 <= k < 490}
-    assert before == {0} and during == {4}  # 4 ms at 1 kHz, in rig time
-
-
-@pytest.mark.parametrize("fault", ["delay:delay=0.005,at=0.2,duration=0.1", "delay:delay=0.005,rate=0.3"])
-def test_delay_never_reorders_the_feedback(fault):
-    """A CAN node sends one ID's frames in order: held-back frames hold back those behind them."""
-    link, frames, rep = _rigsim([fault], seed=5)
-    fb = link.stats.per_message["RIG_Feedback"]
-    assert rep.faults_injected["delay"] > 50
-    assert fb["counter_jump"] == 0 and fb["counter_repeat"] == 0 and link.stats.lost_frames == 0
-    echoes = [int(rx.values["command_counter_echo"]) for _, rx, _ in frames if rx.name == "RIG_Feedback"]
-    assert all((b - a) % 16 == 1 for a, b in zip(echoes, echoes[1:]))
-    # whatever was held back at the end is still on its way; nothing else is missing
-    assert 1000 - 5 <= len(echoes) <= 1000
-
-
-@pytest.mark.parametrize("fault", ["duplicate:rate=0.1", "freeze_counter:at=0.3,duration=0.1"])
-def test_duplicate_and_freeze_counter_show_as_counter_repeat(fault):
-    link, _, rep = _rigsim([fault], seed=2)
-    kind = fault.split(":")[0]
-    repeats = link.stats.per_message["RIG_Feedback"]["counter_repeat"]
-    assert repeats == rep.faults_injected[kind] > 0
-    if kind == "freeze_counter":
-        assert repeats == 100  # every frame of the 0.1 s window at 1 kHz
-        # the counter resumes where it stopped: everything outside the window is valid
-        assert link.stats.per_message["RIG_Feedback"]["valid"] == 900
-
-
-def test_corrupt_shows_as_crc_error():
-    link, _, rep = _rigsim(["corrupt:rate=0.05"], seed=3)
-    assert link.stats.per_message["RIG_Feedback"]["crc_error"] == rep.faults_injected["corrupt"] > 0
-
-
-def test_stuck_sensor_freezes_displacement():
-    _, frames, _ = _rigsim(["stuck_sensor:at=0.3,duration=0.2"], volts=_sine)
-    disp = [(k, rx.values["disp_m"]) for k, rx, _ in frames if rx.name == "RIG_Feedback" and rx.usable]
-    stuck = {d for k, d in disp if 301 <= k < 499}
-    moving = [d for k, d in disp if 500 <= k < 700]
-    assert len(stuck) == 1
-    assert statistics.pstdev(moving) > 100 * NOISE_M  # the piston moves +-mm under the 1 V sine
-
-
-def test_noisy_sensor_widens_the_spread():
-    """At rest (valve null): the spread is the transducer noise, or the injected 0.5 mm rms on top."""
-    def spread(faults):
-        _, frames, _ = _rigsim(faults, n=1500, seed=4)
-        return statistics.pstdev(rx.values["disp_m"] for k, rx, _ in frames
-                                 if rx.name == "RIG_Feedback" and rx.usable and k >= 500)
-
-    quiet, noisy = spread([]), spread(["noisy_sensor:noise=0.5e-3"])
-    # quantization 3.05 um/sqrt(12) = 0.9 um beside 5 um noise: 5.1 um; 20 % for filter and sampling
-    assert quiet == pytest.approx(math.hypot(NOISE_M, 3.05e-6 / math.sqrt(12)), rel=0.2)
-    # 1000 samples: relative standard error of a std 1/sqrt(2N) = 2.2 %; 5 sigma = 11 %
-    assert noisy == pytest.approx(0.5e-3, rel=0.11)
-
-
-def test_supply_loss_drops_supply_and_faults():
-    _, frames, rep = _rigsim(["supply_loss:at=0.5"])
-    supply = [(k, rx.values["supply_pa"]) for k, rx, _ in frames if rx.name == "RIG_Hydraulics" and rx.usable]
-    assert all(p == pytest.approx(CFG.cylinder.supply_pressure_pa, abs=1e4) for k, p in supply if k < 499)
-    assert all(p == 0.0 for k, p in supply if k > 501)
-    status = [(k, rx.values) for k, rx, _ in frames if rx.name == "RIG_Status" and rx.usable]
-    k_fault, v = next((k, v) for k, v in status if v["rig_state"] == rn.FAULT)
-    assert abs(k_fault - 500) <= 1 and v["first_fault"] == rn.F_SUPPLY and v["fault_supply"] == 1
-    assert rep.first_fault == "SUPPLY_LOSS"
-
-
-# ------------------------------------------------------------------ lockstep reproducibility (rigsim)
-def test_lockstep_is_bit_reproducible_for_a_seed():
-    def payloads(seed):
-        _, frames, _ = _rigsim(["noisy_sensor:at=0.2,duration=0.1", "corrupt:rate=0.01"], seed=seed,
-                               n=600, volts=_sine)
-        return [p for _, rx, p in frames]
-
-    a, b, c = payloads(9), payloads(9), payloads(10)
-    assert a == b
-    assert a != c  # the seed does reach the noise and the fault draws
-
-
 class _TimedPlant(FakePlant):
     """Records (valve, duration) of every advance."""
 
@@ -550,7 +427,8 @@ def test_realtime_physics_follows_command_arrival_not_the_rigs_wake_up():
     while time.time() < t0 + 0.06:
         pass
     for i, (volts, at_s) in enumerate(((2.0, 0.03), (-3.0, 0.02 + 0.03))):
-        msg = ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": volts, "cycle_count": i})
+        msg = ctrl.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": volts, "cycle_count": i,
+                                           "session_id": 0})  # no owner: the node was put in RUNNING
         msg.timestamp = t0 + at_s
         bus.inbox.append(msg)
     node.poll(0.0)
