@@ -433,6 +433,7 @@ def test_an_encoder_sends_what_encode_sends_and_raises_what_it_raises(db, name):
             assert (got.arbitration_id, got.is_extended_id, got.dlc, got.timestamp, got.channel,
                     got.is_rx, type(got.data)) == (want.arbitration_id, want.is_extended_id, want.dlc,
                                                    want.timestamp, want.channel, want.is_rx, type(want.data))
+            assert not (got.is_error_frame or got.is_remote_frame or want.is_error_frame or want.is_remote_frame)
         else:
             with pytest.raises(type(error)) as err:
                 encode(*(values[s] for s in order))
@@ -450,3 +451,29 @@ def test_an_encoder_needs_each_value_signal_once(compiled):
                 ("command_mode", "valve_cmd_v", "cycle_count", E2E_COUNTER)]:
         with pytest.raises(ValueError, match="expected each of command_mode, valve_cmd_v, cycle_count"):
             link.encoder("RTHS_Command", bad)
+
+
+@pytest.mark.parametrize("data_ids", [-1, 256, [16] * 15, [16] * 15 + [256]])
+def test_an_e2e_data_id_outside_one_byte_or_a_list_not_of_16_is_refused(data_ids):
+    import re
+
+    from rths_common.link.e2e_table import profile2_tables
+
+    with pytest.raises(ValueError, match=re.escape(f"of 16 data IDs in 0..255, got {data_ids!r}")):
+        profile2_tables(data_ids)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_value_above_the_dbc_maximum_is_out_of_range(compiled):
+    """disp_m is [-0.5|0.5] m in the DBC but 24 bits of 0.1 µm wide (±0.84 m): +0.6 m with a valid CRC is
+    out of range on both decoding paths (the range check's upper bound; test_link.py has a lower one)."""
+    db = codec.load_database()
+    ctrl = codec.Link("RTHS", db, compiled=compiled)
+    msg = db.get_message_by_name("RIG_Feedback")
+    data = bytearray(msg.encode({"e2e_crc": 0, "e2e_counter": 0, "command_counter_echo": 0, "disp_m": 0.0,
+                                 "force_n": 0.0}))
+    data[2:5] = (6_000_000).to_bytes(3, "little")
+    frame = can.Message(arbitration_id=msg.frame_id, data=apply_profile2_crc(bytes(data), codec._data_ids(msg)[0]),
+                        is_extended_id=False)  # the data ID of counter 0
+    assert msg.decode(frame.data, decode_choices=False)["disp_m"] == pytest.approx(0.6)
+    assert ctrl.classify(frame, 0).kind == codec.OUT_OF_RANGE

@@ -144,3 +144,77 @@ def test_dbc_errors_name_the_file(tmp_path: Path):
     partial.write_text(text.replace("BO_ 288 RIG_Feedback", "BO_ 289 RIG_Feedbak"))
     with pytest.raises(DbcError, match="RIG_Feedback is missing"):
         load_database(partial)
+
+
+def test_age_of_the_newest_usable_frame(db):
+    """age_s is what the loop's feedback-age detector reads: inf before any frame, the time since the
+    newest usable one after, unchanged by a frame that is not usable (here a bad CRC)."""
+    ctrl, rig = _pair(db)
+    assert ctrl.age_s("RIG_Feedback", 10**9) == float("inf")
+    ctrl.classify(rig.encode("RIG_Feedback", VALUES["RIG_Feedback"]), 5_000_000)
+    assert ctrl.age_s("RIG_Feedback", 7_500_000) == pytest.approx(2.5e-3, rel=1e-12)
+    bad = rig.encode("RIG_Feedback", VALUES["RIG_Feedback"])
+    data = bytearray(bad.data)
+    data[0] ^= 0xFF
+    got = ctrl.classify(can.Message(arbitration_id=bad.arbitration_id, data=bytes(data), is_extended_id=False),
+                        6_000_000)
+    assert got.kind == codec.CRC_ERROR
+    assert ctrl.age_s("RIG_Feedback", 7_500_000) == pytest.approx(2.5e-3, rel=1e-12)
+    assert ctrl.age_s("RIG_Status", 7_500_000) == float("inf")
+
+
+@pytest.mark.parametrize("which", ["RIG_Feedback", None])
+def test_resync_forgets_the_counter_of_one_message_or_all(db, which):
+    """After resync a repeated counter is accepted as valid (the peer restarted), and the age is unknown."""
+    ctrl, rig = _pair(db)
+    frame = rig.encode("RIG_Feedback", VALUES["RIG_Feedback"])
+    status = rig.encode("RIG_Status", VALUES["RIG_Status"])
+    assert ctrl.classify(frame, 1_000_000).kind == codec.VALID
+    assert ctrl.classify(status, 1_000_000).kind == codec.VALID
+    assert ctrl.classify(frame, 2_000_000).kind == codec.COUNTER_REPEAT
+    ctrl.resync(which)
+    assert ctrl.age_s("RIG_Feedback", 3_000_000) == float("inf")
+    assert ctrl.classify(frame, 3_000_000).kind == codec.VALID
+    status_kind = ctrl.classify(status, 3_000_000).kind
+    assert status_kind == (codec.VALID if which is None else codec.COUNTER_REPEAT)
+
+
+def test_the_cycle_reader_counts_consecutive_frames_valid_and_a_gap_as_lost(db):
+    """Link.reader (the per-cycle fast path of classify): counters 0, 1, 2 are valid; 2 -> 5 is a jump
+    with two frames lost; the values of a jump are still used."""
+    ctrl, rig = _pair(db)
+    read = ctrl.reader("RIG_Feedback", ("disp_m", "force_n"))
+    frames = [rig.encode("RIG_Feedback", VALUES["RIG_Feedback"]) for _ in range(6)]
+    got = [read(frames[i], (k + 1) * 1_000_000) for k, i in enumerate((0, 1, 2, 5))]
+    assert all(isinstance(g, tuple) and g[0] == pytest.approx(0.0123, abs=1e-6) for g in got)
+    assert ctrl.stats.classes[codec.VALID] == 3
+    assert ctrl.stats.classes[codec.COUNTER_JUMP] == 1
+    assert ctrl.stats.lost_frames == 2
+
+
+def test_a_received_frame_carries_its_counter_and_no_loss(db):
+    ctrl, rig = _pair(db)
+    for k in range(3):
+        got = ctrl.classify(rig.encode("RIG_Feedback", VALUES["RIG_Feedback"]), (k + 1) * 1_000_000)
+        assert (got.kind, got.counter, got.lost) == (codec.VALID, k, 0)
+
+
+@pytest.mark.parametrize("path", ["classify", "reader"])
+def test_a_sender_silent_for_exactly_resync_after_s_is_not_yet_stale(db, path):
+    """resync_after_s (0.5 s) is the longest silence after which the counter still counts: a repeat after
+    exactly 0.5 s is a repeat, after 0.5 s + 1 ns any counter is accepted. classify and the cycle reader
+    draw that line at the same place."""
+    ctrl, rig = _pair(db)
+    frame = rig.encode("RIG_Feedback", VALUES["RIG_Feedback"])
+    if path == "classify":
+        def kind(t):
+            return ctrl.classify(frame, t).kind
+    else:
+        read = ctrl.reader("RIG_Feedback", ("disp_m",))
+
+        def kind(t):
+            got = read(frame, t)
+            return codec.VALID if isinstance(got, tuple) else got
+    assert kind(0) == codec.VALID
+    assert kind(500_000_000) == codec.COUNTER_REPEAT
+    assert kind(1_000_000_001) == codec.VALID

@@ -204,3 +204,44 @@ def test_a_non_finite_model_output_is_dropped_at_once(targets):
     d = comp.diagnostics()
     assert d["fallbacks"] == 1.0 and d["healthy"] == 0.0 and d["gain"] == 0.0
     assert np.all(np.isfinite(comp._hist)) and np.all(np.isfinite(comp._theta_blend))
+
+
+@pytest.mark.parametrize("given", [None, 0, 7])
+def test_the_stale_feedback_limit_reaches_the_loop_as_configured(given):
+    """The loop asks the compensator how many repeated samples to pass as they are (docs/osi.md,
+    stale feedback); OSI answers its parameter, 2 by default."""
+    comp = create("osi", DT_S) if given is None else create("osi", DT_S, {"stale_cycles_passed": given})
+    got = comp.stale_cycles_passed()
+    assert type(got) is int and got == (2 if given is None else given)
+
+
+@pytest.mark.parametrize("reengage_s", [1.0, 0.5])
+def test_a_fallback_lasts_reengage_s_and_reengagements_stop_at_max_reengage(targets, reengage_s):
+    """docs/osi.md, fallback: after a fallback the compensator stays uncompensated for reengage_s (within
+    a cycle), then restarts identification, at most max_reengage (3) times. theta_max 1e-3 makes every
+    identified θ a fallback."""
+    comp = create("osi", DT_S, {"theta_max": 1e-3, "reengage_s": reengage_s})
+    plant = ToyActuator(DT_S)
+    healthy = []
+    for target in targets[0][:8000]:
+        plant.advance(comp.step(float(target), plant.measure()))
+        healthy.append(comp.diagnostics()["healthy"])
+    change = np.diff(np.array(healthy))
+    falls, rises = np.nonzero(change < 0)[0], np.nonzero(change > 0)[0]
+    assert len(rises) == 3 and len(falls) == 4
+    gaps = rises - falls[:3]
+    steps = round(reengage_s / DT_S)
+    assert np.all((gaps >= steps) & (gaps <= steps + 1)), gaps
+
+
+@pytest.mark.parametrize("cutoff_hz", [20.0, 60.0])
+def test_the_velocity_low_pass_is_the_butterworth_of_its_parameter(cutoff_hz):
+    """velocity_filter_hz (docs/osi.md: the optional low-pass on v) builds scipy's 2nd-order Butterworth
+    at that cutoff for the compensator's dt_s: its response to noise equals scipy's to 1e-12."""
+    from scipy import signal
+
+    comp = create("osi", DT_S, {"velocity_filter_hz": cutoff_hz})
+    x = np.random.default_rng(4).normal(0.0, 1.0, 2000)
+    got = np.array([comp._vfilt.step(float(v)) for v in x])
+    want = signal.sosfilt(signal.butter(2, cutoff_hz, fs=1.0 / DT_S, output="sos"), x)
+    assert np.max(np.abs(got - want)) <= 1e-12
