@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import time
 import urllib.error
@@ -16,6 +15,7 @@ import pytest
 
 from controller.runtime.telemetry import read_events, read_telemetry
 from tests.conftest import REPO, start
+from tests.integration.test_controller_run import _stop
 from tests.kits.browser import Chromium, find_chromium
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -52,16 +52,6 @@ def _state(url: str) -> dict:
         return json.loads(r.read())
 
 
-def _end(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 @pytest.fixture
 def monitor(tmp_path):
     env = {"RTHS_MONITOR_FILE": str(tmp_path / "monitor.json")}
@@ -69,7 +59,7 @@ def monitor(tmp_path):
     try:
         yield _url_of(proc), env
     finally:
-        _end(proc)
+        _stop(proc)
 
 
 @pytest.fixture
@@ -126,7 +116,7 @@ def test_page_follows_a_lockstep_run_and_its_stop_ramps_out(monitor, browser, tm
         browser.evaluate("document.getElementById('stop').click()")
         out, err = run.communicate(timeout=120)
     finally:
-        _end(run)
+        _stop(run)
     assert "STOP sent" in browser.evaluate("document.getElementById('stopmsg').textContent")
     metrics = json.loads(out)
     assert metrics["final_state"] == "ABORT" and metrics["abort_reason"] == "interrupted", metrics
@@ -168,7 +158,7 @@ def test_finished_run_replays_with_a_time_slider(tmp_path, browser):
         base, token = url.split("/?token=")
         assert _status(base + "/api/stop", "POST", {"X-RTHS-Token": token}) == 409
     finally:
-        _end(proc)
+        _stop(proc)
     assert float(end) > 3.0 and float(at_one) == pytest.approx(1.0), (end, at_one)
     assert state == "RAMP_IN" or state == "RUNNING", state  # 1 s in: ramp-in is 0.5 s, so RUNNING
 

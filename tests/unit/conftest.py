@@ -1,5 +1,8 @@
-"""Fixtures of the host-bus tests (test_hostbus.py, test_hostbus_records.py)."""
+"""Shared fixtures of the unit tests: the host-bus members (test_hostbus*.py), and the process's signal
+handlers kept across a CLI that installs its own (keep_signal_handlers)."""
 from __future__ import annotations
+
+import signal
 
 import can
 import pytest
@@ -22,3 +25,11 @@ def buses(chan):
     yield make
     for b in opened:
         b.shutdown()
+
+
+@pytest.fixture
+def keep_signal_handlers():
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, h in saved.items():
+        signal.signal(s, h)

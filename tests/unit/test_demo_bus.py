@@ -2,7 +2,6 @@
 bus checked for someone else's rig before a rig starts, and a non-zero exit naming each aborted case."""
 from __future__ import annotations
 
-import signal
 import threading
 from pathlib import Path
 
@@ -16,14 +15,6 @@ from rig_sim.node import NodeSettings, RigNode
 from rths_common.link import bus as busmod
 from rths_common.link.codec import Link
 from tests.unit.test_rig_node import FakePlant
-
-
-@pytest.fixture
-def keep_signal_handlers():
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in saved.items():
-        signal.signal(s, h)
 
 
 def test_the_default_bus_becomes_this_demos_own(monkeypatch):

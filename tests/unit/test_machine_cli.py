@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -16,14 +15,6 @@ from controller import cli as rths_cli
 from controller.commands import machine as mc
 from controller.commands import machine_verdict as mv
 from tests.conftest import REPO, program
-
-
-@pytest.fixture
-def keep_signal_handlers():
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in saved.items():
-        signal.signal(s, h)
 
 
 @pytest.mark.parametrize("command, options", [

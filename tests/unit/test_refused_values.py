@@ -2,7 +2,6 @@
 the allowed range and where the value came from (command line option or TOML file)."""
 from __future__ import annotations
 
-import signal
 import time
 
 import can
@@ -18,12 +17,7 @@ from tests.conftest import REPO
 SINE = REPO / "tests" / "files" / "sine_1hz_10mm.toml"
 
 
-@pytest.fixture(autouse=True)
-def keep_signal_handlers():
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in saved.items():
-        signal.signal(s, h)
+pytestmark = pytest.mark.usefixtures("keep_signal_handlers")  # every test runs a CLI that installs its own
 
 
 def _error(capsys, argv) -> str:

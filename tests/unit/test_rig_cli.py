@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 
 import pytest
 
@@ -21,14 +20,6 @@ def no_bus(monkeypatch):
         raise AssertionError("a bus was opened although the input was bad")
 
     monkeypatch.setattr(busmod, "open_bus", refuse)
-
-
-@pytest.fixture
-def keep_signal_handlers():
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in saved.items():
-        signal.signal(s, h)
 
 
 def test_describe_json_has_the_derived_figures(capsys):
