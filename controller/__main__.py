@@ -1,5 +1,5 @@
 import sys
 
-from controller.cli import main
+from rths_common.entry import rths
 
-sys.exit(main())
+sys.exit(rths())

@@ -1,5 +1,5 @@
 import sys
 
-from rig_sim.cli import main
+from rths_common.entry import rig_sim
 
-sys.exit(main())
+sys.exit(rig_sim())

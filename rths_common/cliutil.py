@@ -15,13 +15,13 @@ import threading
 import traceback
 from typing import Any, Callable
 
+from rths_common.entry import EXIT_INTERRUPTED
 from rths_common.errors import RthsError
 from rths_common.jsonsafe import sanitize
 from rths_common.link import bus as busmod
 
 EXIT_OK = 0
 EXIT_ERROR = 2
-EXIT_INTERRUPTED = 130
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

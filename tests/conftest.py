@@ -73,8 +73,8 @@ def start(name: str, *args: str, env: dict | None = None, **kw) -> subprocess.Po
                             text=True, env=e, **kw)
 
 
-def wait_ready(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
-    """Wait for rig-sim's 'ready' line on stdout."""
+def wait_ready(proc: subprocess.Popen, timeout_s: float = 30.0, marker: str = "ready") -> str:
+    """Wait for a line containing ``marker`` on stdout (rig-sim's 'ready' line by default)."""
     import selectors
 
     sel = selectors.DefaultSelector()
@@ -85,9 +85,9 @@ def wait_ready(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
             raise AssertionError(f"process exited early ({proc.returncode}): {proc.stderr.read()}")
         if sel.select(timeout=0.1):
             line = proc.stdout.readline()
-            if "ready" in line:
+            if marker in line:
                 return line
-    raise AssertionError("no 'ready' line in time")
+    raise AssertionError(f"no {marker!r} line in time")
 
 
 class EndedBeforeRunning(AssertionError):

@@ -38,6 +38,9 @@ def cmd_ping(args: argparse.Namespace) -> int:
     try:
         link = Link("RTHS", db)
         wait_for_rig(bus, link, args.wait)
+        if not args.json and not args.quiet:  # like ping(8): say what starts, and how to stop it
+            print(f"ping: the rig answers on {spec.describe()}; {args.count} round trips at {args.rate:g} Hz "
+                  f"(Ctrl-C stops and prints the figures so far)", flush=True)
         progress = None
         if not args.json and not args.quiet and sys.stderr.isatty():
             from tqdm import tqdm

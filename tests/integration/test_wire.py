@@ -135,7 +135,10 @@ def test_signals_exit_cleanly_and_release_the_hub(hub_port, sig):
     rig = start("rig-sim", "run", "--interface", "hub")
     wait_ready(rig)
     ping = start("rths", "ping", "--interface", "hub", "--count", "100000", "--rate", "1000")
-    time.sleep(2.0)
+    # the signal must reach a ping that is talking to the rig (its first line says so), not one still
+    # importing numpy: on a loaded machine that takes longer than any fixed sleep
+    wait_ready(ping, timeout_s=60.0, marker="the rig answers")
+    time.sleep(1.0)
     ping.send_signal(sig)
     _, ping_err = ping.communicate(timeout=20)
     rig.send_signal(sig)
