@@ -16,9 +16,15 @@ from rths_common.link.codec import default_dbc_path, load_database
 from rths_common.link.hub import url
 from rths_common.link.session import protocol_version
 from tests.conftest import program
-from tests.integration.test_controller_run import RELAXED, SINE, _rig, _running, _stop
+from tests.integration.test_controller_run import SINE, _rig, _running, _stop
 
 pytestmark = pytest.mark.integration
+
+# What these tests prove is who may drive the rig, not timing: the detectors a loaded machine trips
+# are relaxed. A CI run beside other jobs (load 12) stopped a run for 53 ms with no new feedback (a
+# 50-cycle timeout then ended it, the rig was free, and the second controller found no owner), and a
+# 160 ms stop reached the 10 mm tracking limit of this 10 mm sine; the 80 mm displacement limit stays.
+RELAXED = ("--set", "safety.feedback_timeout_cycles=400", "--set", "safety.max_tracking_error_m=0.05")
 
 
 def _controller(out: Path, *extra: str, timeout_s: float = 120) -> tuple[subprocess.CompletedProcess, dict]:
@@ -29,10 +35,11 @@ def _controller(out: Path, *extra: str, timeout_s: float = 120) -> tuple[subproc
 
 
 def test_a_second_controller_is_refused_and_the_first_run_ends_done(hub_port, tmp_path):
-    # the first test lasts 25 s: the second controller's start-up (2-6 s here) ends well inside it; a
+    # the first test lasts 40 s: the second controller's start-up (2-6 s here quiet, over 20 s at load
+    # 12) ends inside it; a
     # 2 s rig watchdog: a loaded machine stopped the first controller for 226 ms once (a 0.2 s watchdog
     # then faulted the rig, and the second controller was told that instead)
-    rig, first, out_a = _running(tmp_path, (*RELAXED, "--set", "target.duration_s=25"), then_s=0.3,
+    rig, first, out_a = _running(tmp_path, (*RELAXED, "--set", "target.duration_s=40"), then_s=0.3,
                                  rig_args=("--report", "{out}/rig.json", "--watchdog", "2.0"))
     try:
         second, m_b = _controller(tmp_path / "second")
@@ -106,11 +113,7 @@ def test_a_log_replayed_beside_a_live_run_is_refused_and_the_run_ends_done(hub_p
     with can.BLFWriter(str(blf)) as writer:
         for frame in sent:
             writer.on_message_received(frame)
-    # what is tested is the refusal of the replayed frames, not tracking: a loaded machine that stops the
-    # live run for 160 ms reaches the 10 mm tracking limit of this 10 mm sine (a fresh-clone CI did, at
-    # 10.0021 mm), so the limit is relaxed as in the reliability suite; the 80 mm displacement limit stays
-    rig, live, out = _running(tmp_path, (*RELAXED, "--set", "target.duration_s=20",
-                                         "--set", "safety.max_tracking_error_m=0.05"), then_s=0.3,
+    rig, live, out = _running(tmp_path, (*RELAXED, "--set", "target.duration_s=20"), then_s=0.3,
                               rig_args=("--report", "{out}/rig.json", "--watchdog", "2.0"))
     try:  # the earlier controller's frames, at their pace, onto the bus of the live run
         play = subprocess.run([sys.executable, "-m", "can.player", "-i", "remote", "-c", url(hub_port), str(blf)],
