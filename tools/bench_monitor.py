@@ -11,7 +11,15 @@ with and without the page open, interleaved.
    ``rths monitor`` serving a headless Chromium that has the page open (it reports its update rate),
    alternating; period error p99 and compute p50 from each run's metrics.json.
 
+3. ``--page-runs N``: the page's own update rate, N times: ``rths monitor`` (``--monitor-tree`` runs it
+   from another checkout, to compare pages interleaved), a hybrid test (El Centro + 60 s of free
+   vibration, seven plots; ``--clock lockstep`` in-process, or ``realtime`` against ``rig-sim run``) and
+   headless Chromium with the page open. An *update* is a server snapshot (a datagram, its ``seq``)
+   newly drawn into the page: the page's ``rthsStats().draws`` over ``--page-s`` seconds of RUNNING,
+   beside the datagrams the monitor received in the same seconds (the most the page could draw).
+
     python tools/bench_monitor.py --runs 3 --duration 20
+    python tools/bench_monitor.py --page-runs 3 --page-s 10 --clock lockstep [--monitor-tree /work/main]
 """
 from __future__ import annotations
 
@@ -145,15 +153,109 @@ def runs(n: int, duration: float) -> None:
     print(f"\nrun folders: {out}", file=sys.stderr)
 
 
+HYBRID = Path(__file__).resolve().parents[1] / "controller" / "config" / "scenarios" / "hybrid_vrths_elcentro.toml"
+
+
+def _get(url: str) -> dict:
+    import urllib.request
+
+    with urllib.request.urlopen(url, timeout=30) as r:
+        return json.loads(r.read())
+
+
+def _sample(browser: Chromium, base: str, token: str, run_id: int) -> tuple[float, int, int, str]:
+    """(time, updates the page drew, datagrams the monitor received, state); the monitor's answer without
+    samples (all after t = 1e12 s of its run)."""
+    st = _get(f"{base}/api/state?token={token}&after=1e12&run={run_id}")
+    return time.monotonic(), browser.evaluate("window.rthsStats().draws"), st["seq"], st["snapshot"].get("state")
+
+
+def page_runs(n: int, seconds: float, clock: str, tree: Path | None) -> None:
+    import urllib.request
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        raise SystemExit("no chromium: the page cannot be opened")
+    out = Path(tempfile.mkdtemp(prefix="bench_monitor_page_"))
+    print(f"page from {tree or 'this tree'}, {clock} hybrid run, {seconds:.0f} s of RUNNING per run")
+    print("| run | load avg | page updates/s | datagrams/s at the monitor | drawn / received | update gap p50 / p90 "
+          "(ms) | browser + monitor CPU (of one core) | state at the end |")
+    print("|---|---|---|---|---|---|---|---|")
+    rates = []
+    for k in range(n):
+        env = {**os.environ, "RTHS_MONITOR_FILE": str(out / "monitor.json")}
+        mon_env = dict(env, PYTHONPATH=str(tree)) if tree else env
+        procs: list[subprocess.Popen] = []
+        browser = None
+        try:
+            mon = subprocess.Popen([sys.executable, "-m", "controller", "monitor", "--port", "0"],
+                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=mon_env,
+                                   cwd=tree, start_new_session=True)
+            procs.append(mon)
+            url = next(line.split()[1] for line in mon.stdout if line.startswith("open http://"))
+            base, token = url.split("/?token=")
+            args = [sys.executable, "-m", "controller", "run", str(HYBRID), "--set", "hybrid.pad_s=60", "--no-report",
+                    "--json", "--quiet", "--out", str(out / "runs")]
+            if clock == "lockstep":
+                args += ["-i", "rigsim", "-c", "default", "--bus-option", "rate_hz=1000", "--clock", "lockstep"]
+            else:
+                rig = subprocess.Popen([sys.executable, "-m", "rig_sim", "run", "--quiet", "--rate", "1000"],
+                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+                procs.append(rig)
+                rig.stdout.readline()
+            run = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+            procs.append(run)
+            deadline = time.monotonic() + 120
+            while _get(f"{base}/api/state?token={token}")["snapshot"].get("state") != "RUNNING":
+                if run.poll() is not None or time.monotonic() > deadline:
+                    raise SystemExit("the run ended or never reached RUNNING")
+                time.sleep(0.2)
+            browser = Chromium(chromium)
+            browser.navigate(url, settle_s=3.0)
+
+            cpu0 = browser.cpu_s() + group_cpu_s(mon.pid)
+            run_id = _get(f"{base}/api/state?token={token}")["run_id"]
+            t0, d0, s0, _ = _sample(browser, base, token, run_id)
+            time.sleep(seconds)
+            t1, d1, s1, state = _sample(browser, base, token, run_id)
+            cpu = 100 * (browser.cpu_s() + group_cpu_s(mon.pid) - cpu0) / (t1 - t0)
+            stats = browser.evaluate("window.rthsStats()")
+            rate = (d1 - d0) / (t1 - t0)
+            rates.append(rate)
+            gap = f"{stats['median_interval_ms']:.0f} / {stats['p90_interval_ms']:.0f}" \
+                if stats.get("median_interval_ms") else "-"
+            print(f"| {k + 1} | {os.getloadavg()[0]:.1f} | {rate:.1f} | {(s1 - s0) / (t1 - t0):.1f} | {d1 - d0} / "
+                  f"{s1 - s0} | {gap} | {cpu:.0f} % | {state} |", flush=True)
+            req = urllib.request.Request(f"{base}/api/stop", method="POST", data=b"", headers={"X-RTHS-Token": token})
+            urllib.request.urlopen(req, timeout=30).read()
+            run.wait(timeout=120)
+        finally:
+            if browser is not None:
+                browser.close()
+            for p in reversed(procs):
+                if p.poll() is None:
+                    p.terminate()
+                    p.wait(timeout=30)
+        time.sleep(2.0)
+    print(f"median page updates/s over {n} runs: {statistics.median(rates):.1f} (min {min(rates):.1f})")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=0, help="pairs of real-time runs (0: microbenchmark only)")
     ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--page-runs", type=int, default=0, help="runs measuring the page's own update rate")
+    ap.add_argument("--page-s", type=float, default=10.0, help="seconds of RUNNING measured per page run")
+    ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="the page runs' clock")
+    ap.add_argument("--monitor-tree", type=Path, help="run rths monitor from this checkout (compare pages)")
     args = ap.parse_args()
     from controller.commands.machine import calibrate, calibration_line
 
     print(calibration_line(calibrate()), flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}", flush=True)
+    if args.page_runs:
+        page_runs(args.page_runs, args.page_s, args.clock, args.monitor_tree)
+        return 0
     micro()
     if args.runs:
         runs(args.runs, args.duration)

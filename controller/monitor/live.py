@@ -2,6 +2,7 @@
 
 A thread receives on the monitor's UDP socket; the HTTP handlers read :meth:`LiveFeed.view`.
 A datagram that is not ours (magic, token, lengths) is counted in ``rejected`` and dropped.
+A page's stream (:meth:`LiveFeed.wait_for`) wakes on each datagram taken.
 """
 from __future__ import annotations
 
@@ -14,11 +15,14 @@ from typing import Any
 import numpy as np
 
 from controller.monitor import channel
-from controller.monitor.view import WINDOW_S, RunningScore, build_view
+from controller.monitor.view import WINDOW_S, RunningScore, build_view, window_numbers
 
 log = logging.getLogger(__name__)
 
 HISTORY_HZ = 100.0
+# J1 and the percentiles over the 10 s window are recomputed after this much new data, not on every
+# view: they move by a few samples in 10 s between two 25 Hz updates, and they are the costly part
+NUMBERS_EVERY_S = 0.2
 
 
 class LiveFeed:
@@ -26,6 +30,8 @@ class LiveFeed:
         self.sock = sock
         self._token = token.encode("ascii")
         self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._numbers: tuple[int, float, dict[str, Any]] | None = None  # (run_id, t_s, window numbers)
         self._n_keep = int(WINDOW_S * HISTORY_HZ)
         self.columns: tuple[str, ...] = ()
         self._rows = np.zeros((0, 0))
@@ -42,11 +48,17 @@ class LiveFeed:
         self._thread = threading.Thread(target=self._receive, name="monitor-feed", daemon=True)
         self._running = True
 
+    @property
+    def running(self) -> bool:
+        return self._running
+
     def start(self) -> None:
         self._thread.start()
 
     def close(self) -> None:
-        self._running = False
+        with self._changed:
+            self._running = False
+            self._changed.notify_all()
         self.sock.close()
 
     def _receive(self) -> None:
@@ -89,6 +101,7 @@ class LiveFeed:
             if "floors_m" in snap and len(self._rows) and "t_s" in self.columns:
                 # on the telemetry's clock (the last sample of this datagram): the page merges both alike
                 self._floors.append((float(self._rows[-1, self.columns.index("t_s")]), snap["floors_m"]))
+            self._changed.notify_all()
 
     def _start_run(self, columns: tuple[str, ...], addr) -> None:
         self.columns = columns
@@ -98,6 +111,20 @@ class LiveFeed:
         self._floors.clear()
         self._score.reset()
         log.info("monitoring a test from %s:%d", *addr)
+
+    def wait_for(self, seen: int, timeout_s: float) -> int:
+        """Block until a datagram after number ``seen`` has been taken (or ``timeout_s``); ``received``."""
+        with self._changed:
+            self._changed.wait_for(lambda: self.received != seen or not self._running, timeout_s)
+            return self.received
+
+    def _window_numbers(self, cols: dict[str, np.ndarray]) -> dict[str, Any]:
+        t_now = float(cols["t_s"][-1]) if "t_s" in cols and len(cols["t_s"]) else 0.0
+        cached = self._numbers
+        if cached is None or cached[0] != self.run_id or not 0.0 <= t_now - cached[1] < NUMBERS_EVERY_S:
+            cached = (self.run_id, t_now, window_numbers(cols, dt_s=self._dt_s, snapshot=self._snapshot))
+            self._numbers = cached
+        return cached[2]
 
     def view(self, after_t_s: float | None = None, run_id: int | None = None) -> dict[str, Any]:
         """The page's data; ``after_t_s`` of the page's ``run_id``: only the samples it lacks."""
@@ -115,6 +142,7 @@ class LiveFeed:
                 floors = {"t_s": list(t), "floors_m": [list(x) for x in f]}
             view = build_view(cols, dt_s=self._dt_s, score=self._score, snapshot=self._snapshot, mode="live",
                               seq=self.received, floors=floors, after_t_s=after_t_s,
+                              window=self._window_numbers(cols),
                               extra={"monitor": {"received": self.received, "rejected": self.rejected},
                                      "connected": self._controller is not None, "run_id": self.run_id})
             self._cache = (key, view)

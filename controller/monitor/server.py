@@ -1,7 +1,10 @@
 """The monitor's HTTP server on 127.0.0.1: one page, its scripts, its data, STOP. Every request needs the token.
 
 The token comes as ``?token=`` (the URL printed at start) or the ``X-RTHS-Token`` header (what the
-page's script sends). Without it: 401; a wrong one: 403. STOP (``POST /api/stop``) exists only over a
+page's script sends). Without it: 401; a wrong one: 403. A live page reads ``/api/stream``: one
+kept-open response (server-sent events) that carries each datagram's new samples as it arrives,
+instead of a request per update (a poll cost the niced monitor a request to parse and the page a
+round trip, ~15-95 ms here under load). STOP (``POST /api/stop``) exists only over a
 live feed and does the one thing Ctrl-C does: it sets the loop's stop event (the graded ramp-out).
 """
 from __future__ import annotations
@@ -26,6 +29,9 @@ log = logging.getLogger(__name__)
 
 STATIC = {"index.html": "text/html; charset=utf-8", "monitor.js": "text/javascript; charset=utf-8",
           "uPlot.iife.min.js": "text/javascript; charset=utf-8", "uPlot.min.css": "text/css; charset=utf-8"}
+
+
+STREAM_IDLE_S = 5.0  # with no datagram for this long, a stream sends a comment line
 
 
 def _static(name: str) -> bytes:
@@ -101,8 +107,49 @@ class _Handler(BaseHTTPRequestHandler):
                 self._send(HTTPStatus.BAD_REQUEST, b"expected t and after in seconds, run an integer\n")
                 return
             self._json(src.view(t) if isinstance(src, RunReplay) else src.view(after, run_id))
+        elif path == "/api/stream":
+            src = self.server.source
+            if not isinstance(src, LiveFeed):
+                self._send(HTTPStatus.CONFLICT, b"a finished run has no stream: read /api/state?t=\n")
+                return
+            try:
+                after = float(query["after"][0]) if "after" in query else None
+                run_id = int(query["run"][0]) if "run" in query else None
+            except ValueError:
+                self._send(HTTPStatus.BAD_REQUEST, b"expected after in seconds, run an integer\n")
+                return
+            self._stream(src, after, run_id)
         else:
             self._send(HTTPStatus.NOT_FOUND, b"not found\n")
+
+    def _stream(self, feed: LiveFeed, after: float | None, run_id: int | None) -> None:
+        """Server-sent events: after each datagram, the samples the page lacks (a slow page's socket
+        fills, this thread waits in ``write``, and the next event carries everything since: a slow
+        browser loses updates, it never queues them here)."""
+        self.send_response(HTTPStatus.OK)
+        self.send_header("Content-Type", "text/event-stream")
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.end_headers()
+        self.close_connection = True  # no length: the response ends when the connection does
+        seen = -2
+        try:
+            while feed.running:
+                received = feed.wait_for(seen, STREAM_IDLE_S)
+                if received == seen:
+                    self.wfile.write(b": idle\n\n")  # a comment: finds a page that went away
+                    continue
+                view = feed.view(after, run_id)
+                new_run = view["run_id"] != run_id
+                seen, run_id = view["seq"], view["run_id"]
+                t = view["series"].get("t_s")
+                if t:
+                    after = t[-1]
+                elif new_run:
+                    after = None
+                self.wfile.write(b"data: " + json.dumps(view, allow_nan=False).encode() + b"\n\n")
+        except OSError:  # the page closed or reloaded (BrokenPipe, ConnectionReset)
+            pass
 
     def do_POST(self) -> None:  # noqa: N802
         url = urlsplit(self.path)

@@ -54,23 +54,41 @@ class RunningScore:
 
 def build_view(cols: Mapping[str, np.ndarray], *, dt_s: float, score: RunningScore, snapshot: Mapping[str, Any],
                mode: str, seq: int, floors: Mapping[str, Any] | None = None,
-               extra: Mapping[str, Any] | None = None, after_t_s: float | None = None) -> dict[str, Any]:
+               extra: Mapping[str, Any] | None = None, after_t_s: float | None = None,
+               window: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The page's data: the last :data:`WINDOW_S` of ``cols`` (sample spacing ``dt_s``) and the numbers.
 
     With ``after_t_s`` the series hold only the samples after that time (the page appends them to what
-    it has: a few rows per update instead of the whole window); the numbers cover the whole window."""
+    it has: a few rows per update instead of the whole window). The numbers over the whole window are
+    ``window`` when given (a caller that refreshes them less often than it builds views), else
+    :func:`window_numbers` of ``cols``."""
     series: dict[str, list] = {}
     t_all = np.asarray(cols.get("t_s", ()), dtype=float)
     first = 0 if after_t_s is None else int(np.searchsorted(t_all, after_t_s, side="right"))
     for name, col in PLOTTED:
         if col in cols:
             series[name] = _finite_list(np.asarray(cols[col], dtype=float)[first:])
+    t = cols.get("target_m")
+    m = cols.get("measured_m")
+    if t is not None and m is not None and len(t):
+        series["error_m"] = _finite_list((np.asarray(m, float) - np.asarray(t, float))[first:])
     numbers: dict[str, Any] = {"J2_running_pct": score.j2_pct(), "samples_scored": score.n}
+    numbers.update(window if window is not None else window_numbers(cols, dt_s=dt_s, snapshot=snapshot))
+    # the series are JSON-safe already (_finite_list): no second walk over thousands of floats per poll
+    out = sanitize({"mode": mode, "seq": seq, "snapshot": dict(snapshot), "numbers": numbers,
+                    "floors": dict(floors) if floors else None, **(extra or {})})
+    out["series"] = series
+    return out
+
+
+def window_numbers(cols: Mapping[str, np.ndarray], *, dt_s: float, snapshot: Mapping[str, Any]) -> dict[str, Any]:
+    """J1, period error p99 and compute p50 over the window ``cols`` (a cross-correlation and two
+    percentiles: the costly part of a view, ~1-3 ms here)."""
+    numbers: dict[str, Any] = {}
     t = cols.get("target_m")
     m = cols.get("measured_m")
     state = cols.get("state")
     if t is not None and m is not None and len(t):
-        series["error_m"] = _finite_list((np.asarray(m, float) - np.asarray(t, float))[first:])
         run = (np.asarray(state) == RUNNING_CODE) if state is not None else np.ones(len(t), bool)
         numbers["J1_window_ms"] = math.nan
         if run.sum() > 50:
@@ -87,11 +105,7 @@ def build_view(cols: Mapping[str, np.ndarray], *, dt_s: float, score: RunningSco
         numbers["period_error_p99_us"] = float(np.percentile(err, 99)) if err.size else math.nan
         comp = np.asarray(cols.get("compute_us", []), float)
         numbers["compute_p50_us"] = float(np.median(comp)) if comp.size else math.nan
-    # the series are JSON-safe already (_finite_list): no second walk over thousands of floats per poll
-    out = sanitize({"mode": mode, "seq": seq, "snapshot": dict(snapshot), "numbers": numbers,
-                    "floors": dict(floors) if floors else None, **(extra or {})})
-    out["series"] = series
-    return out
+    return numbers
 
 
 def _finite_list(a: np.ndarray) -> list:

@@ -1,4 +1,8 @@
-// rths monitor page: polls /api/state every 30 ms, draws with uPlot (vendored, see LICENSE.uPlot).
+// rths monitor page. A live test arrives as a stream (/api/stream, server-sent events: each event the
+// samples after the page's last one); a finished run is read from /api/state?t= when the slider moves.
+// Drawing is apart from receiving: every event is merged at once (cheap), and the plots are redrawn once
+// per animation frame from the newest data, so a slow draw skips snapshots instead of queueing them.
+// uPlot is vendored (see LICENSE.uPlot).
 "use strict";
 (function () {
   const token = window.RTHS_TOKEN;
@@ -26,28 +30,47 @@
       points: { show: false }, paths: uPlot.paths.points() }] }, [null, [[], []]], $("p_phase"));
 
   function fmt(v, d) { return (v === null || v === undefined || Number.isNaN(v)) ? "–" : (typeof v === "number" ? v.toFixed(d === undefined ? 3 : d) : String(v)); }
-  function rows(el, obj) { el.innerHTML = Object.entries(obj).map(([k, v]) => `<tr><td>${k}</td><td class="v">${v}</td></tr>`).join(""); }
+  // text that did not change is not written: no style and layout work for the browser
+  function text(el, v) { v = String(v); if (el.textContent !== v) el.textContent = v; }
+  const cells = new Map();  // table element -> {keys, value cells}
+  function rows(el, obj) {
+    const keys = Object.keys(obj), have = cells.get(el);
+    if (!have || have.keys.join("\u0000") !== keys.join("\u0000")) {
+      el.innerHTML = keys.map((k) => `<tr><td>${k}</td><td class="v"></td></tr>`).join("");
+      cells.set(el, { keys: keys, tds: Array.from(el.querySelectorAll("td.v")) });
+    }
+    const tds = cells.get(el).tds;
+    keys.forEach((k, i) => text(tds[i], obj[k]));
+  }
   const RIG = { 0: "OFF", 1: "ARMED", 2: "RUNNING", 3: "FAULT" };
 
-  let mode = null, lastSeq = -1, updates = 0, t0 = performance.now(), busy = false, sliderT = null;
-  let buf = {}, fbuf = {}, runId = null;  // fbuf: the floors (hybrid tests)
-  const draws = [];  // times of the draws of the last 2 s (the rate shown)
-  const gaps = [];   // intervals between draws (ms), for window.rthsStats()
-  const drawMs = []; // time one draw takes (ms)
-  const fetchMs = []; // time one poll takes (ms)
+  let mode = null, runId = null, latest = null, dirty = false, drawnSeq = -1, sliderT = null, stream = null;
+  let received = 0, updates = 0;
+  let buf = {}, fbuf = {};  // the last 10 s of samples; fbuf: the floors (hybrid tests)
+  const draws = [];   // times of the draws of the last 2 s (the rate shown)
+  const gaps = [];    // intervals between updates drawn (ms), for window.rthsStats()
+  const drawMs = [];  // script time of one draw (ms)
   const med = (a) => a.length ? a.slice().sort((x, y) => x - y)[Math.floor(a.length / 2)] : null;
+  // an update: a snapshot of the server (its seq) newly drawn into the header, the numbers and the plots
   window.rthsStats = () => {
     const g = gaps.filter((x) => x < 1000).sort((a, b) => a - b);  // gaps of 1 s and more: no test publishing
-    return { draws: updates, median_interval_ms: g.length ? g[Math.floor(g.length / 2)] : null,
+    return { draws: updates, received: received, last_seq: latest ? latest.seq : null, drawn_seq: drawnSeq,
+             median_interval_ms: g.length ? g[Math.floor(g.length / 2)] : null,
              p90_interval_ms: g.length ? g[Math.floor(0.9 * g.length)] : null,
-             median_draw_ms: med(drawMs), median_poll_ms: med(fetchMs), polls: fetchMs.length,
+             median_draw_ms: med(drawMs), transport: stream ? "stream" : "poll",
              visibility: document.visibilityState };
   };
-  // live: the server sends the samples after the last one the page has; the page keeps 10 s of them
+  // live: each event has the samples after the last one the page has; the page keeps 10 s of them
   function merge(d) {
     if (mode !== "live" || d.run_id !== runId) { buf = {}; fbuf = {}; runId = d.run_id; }
-    for (const [k, v] of Object.entries(d.series)) buf[k] = (buf[k] || []).concat(v);
-    if (d.floors) { fbuf.t_s = (fbuf.t_s || []).concat(d.floors.t_s); fbuf.floors_m = (fbuf.floors_m || []).concat(d.floors.floors_m); }
+    const have = buf.t_s && buf.t_s.length ? buf.t_s[buf.t_s.length - 1] : -Infinity;
+    const nt = d.series.t_s || [];
+    let skip = 0; while (skip < nt.length && nt[skip] <= have) skip++;  // a reconnected stream's overlap
+    for (const [k, v] of Object.entries(d.series)) buf[k] = (buf[k] || []).concat(skip ? v.slice(skip) : v);
+    if (d.floors) {
+      const fh = fbuf.t_s && fbuf.t_s.length ? fbuf.t_s[fbuf.t_s.length - 1] : -Infinity;
+      d.floors.t_s.forEach((tf, i) => { if (tf > fh) { (fbuf.t_s = fbuf.t_s || []).push(tf); (fbuf.floors_m = fbuf.floors_m || []).push(d.floors.floors_m[i]); } });
+    }
     const t = buf.t_s || [];
     if (t.length) {
       const cut = t[t.length - 1] - 10.0;
@@ -58,29 +81,39 @@
       if (j) { fbuf.t_s = ft.slice(j); fbuf.floors_m = fbuf.floors_m.slice(j); }
     }
   }
+  function take(d) {
+    if (mode === null) {
+      mode = d.mode;
+      if (mode === "run") { $("stop").disabled = true; $("stop").title = "a finished run"; $("replay").className = "";
+        $("slider").max = d.duration_s; $("slider").value = d.duration_s; }
+    }
+    merge(d); latest = d; received++; dirty = true;
+  }
   function draw(d) {
-    merge(d);
     const s = buf, n = d.numbers, snap = d.snapshot || {};
-    const st = snap.state || "waiting for a controller"; $("state").textContent = st; $("state").className = st;
-    $("title").textContent = (snap.test || "") + (snap.clock ? " · " + snap.clock : "");
-    $("rig").textContent = RIG[snap.rig_state] || snap.rig_state; $("cycle").textContent = snap.cycle || 0;
-    $("seq").textContent = d.seq;
+    const st = snap.state || "waiting for a controller";
+    text($("state"), st); if ($("state").className !== st) $("state").className = st;
+    text($("title"), (snap.test || "") + (snap.clock ? " · " + snap.clock : ""));
+    text($("rig"), RIG[snap.rig_state] || snap.rig_state); text($("cycle"), snap.cycle || 0);
+    text($("seq"), d.seq);
+    if (mode === "run") text($("tnow"), fmt(d.t_s, 2));
     const t = s.t_s || [];
     const safe = (a) => (a || t.map(() => null));
     const mm = (a) => safe(a).map((v) => v === null ? null : 1e3 * v);  // displacements are plotted in mm
-    plots.p_track.setData([t, mm(s.target_m), mm(s.measured_m)]);
+    const target = mm(s.target_m), measured = mm(s.measured_m);
+    plots.p_track.setData([t, target, measured]);
     plots.p_err.setData([t, mm(s.error_m)]);
     plots.p_valve.setData([t, safe(s.valve_v), safe(s.force_n)]);
     plots.p_osi.setData([t, safe(s.osi_theta_norm), safe(s.osi_cov_trace), safe(s.osi_est_delay_s).map((v) => v === null ? null : 1e3 * v), safe(s.osi_healthy)]);
     plots.p_time.setData([t, safe(s.compute_us), safe(s.lateness_us)]);
     const hyb = fbuf.t_s && fbuf.t_s.length;
-    $("hybrid1").style.display = hyb ? "" : "none";
+    const show = hyb ? "" : "none"; if ($("hybrid1").style.display !== show) $("hybrid1").style.display = show;
     if (hyb) {
       const ft = fbuf.t_s, fm = fbuf.floors_m, nf = fm[0].length;
       plots.p_floors.setData([ft].concat([0, 1, 2, 3, 4].map((j) => j < nf ? fm.map((r) => 1e3 * r[j]) : ft.map(() => null))));
     }
     const recent = Math.max(0, t.length - 200);  // the last 2 s at 100 Hz
-    plots.p_phase.setData([null, [mm(s.target_m).slice(recent), mm(s.measured_m).slice(recent)]]);
+    plots.p_phase.setData([null, [target.slice(recent), measured.slice(recent)]]);
     const late = (snap.indications || {}).late || 0;
     rows($("numbers"), {
       "J1 (window, ms)": fmt(n.J1_window_ms, 2), "J2 running (%)": fmt(n.J2_running_pct, 2),
@@ -94,50 +127,47 @@
     if (snap.publisher) fr["monitor updates dropped"] = snap.publisher.dropped;
     rows($("frames"), fr);
   }
-  async function poll() {
-    if (busy) return; busy = true;
-    try {
-      const last = buf.t_s && buf.t_s.length ? buf.t_s[buf.t_s.length - 1] : null;
-      const url = "/api/state" + (mode === "run" ? (sliderT !== null ? "?t=" + sliderT : "")
-        : (last !== null ? "?after=" + last + "&run=" + runId : ""));
-      const f0 = performance.now();
-      const r = await fetch(url, { headers: hdr, cache: "no-store" });
-      fetchMs.push(performance.now() - f0); if (fetchMs.length > 2000) fetchMs.shift();
-      if (r.ok) {
-        const d = await r.json();
-        if (mode === null) {
-          mode = d.mode;
-          if (mode === "run") { $("stop").disabled = true; $("stop").title = "a finished run"; $("replay").className = "";
-            $("slider").max = d.duration_s; $("slider").value = d.duration_s; }
-        }
-        if (mode === "run") $("tnow").textContent = fmt(d.t_s, 2);
-        const now = performance.now();
-        if (d.seq !== lastSeq || mode === "run") {
-          if (draws.length) { gaps.push(now - draws[draws.length - 1]); if (gaps.length > 5000) gaps.shift(); }
-          lastSeq = d.seq; updates++; draws.push(now);
-          const a = performance.now(); draw(d); drawMs.push(performance.now() - a); if (drawMs.length > 2000) drawMs.shift();
-        }
-        while (draws.length && draws[0] < now - 2000) draws.shift();
-        $("rate").textContent = (draws.length / Math.min(2, (now - t0) / 1000)).toFixed(1);  // over the last 2 s
+  // one draw per animation frame at most, of the newest data (a hidden page draws nothing)
+  function frame() {
+    const now = performance.now();
+    if (dirty) {
+      dirty = false;
+      const a = performance.now(); draw(latest); drawMs.push(performance.now() - a); if (drawMs.length > 2000) drawMs.shift();
+      if (latest.seq !== drawnSeq) {
+        if (draws.length) { gaps.push(now - draws[draws.length - 1]); if (gaps.length > 5000) gaps.shift(); }
+        drawnSeq = latest.seq; updates++; draws.push(now);
       }
-    } catch (e) { /* the monitor restarted or the page is closing: try again next tick */ }
-    busy = false;
+    }
+    while (draws.length && draws[0] < now - 2000) draws.shift();
+    text($("rate"), (draws.length / 2).toFixed(1));  // over the last 2 s
+    requestAnimationFrame(frame);
   }
-  $("slider").addEventListener("input", (e) => { sliderT = e.target.value; poll(); });
+  async function fetchState(query) {
+    const r = await fetch("/api/state" + query, { headers: hdr, cache: "no-store" });
+    if (!r.ok) throw new Error("HTTP " + r.status);
+    take(await r.json());
+  }
+  // the stream resumes after the page's last sample when it reconnects (a monitor busy or restarted)
+  function openStream() {
+    const last = buf.t_s && buf.t_s.length ? buf.t_s[buf.t_s.length - 1] : null;
+    const q = "?token=" + encodeURIComponent(token) + (last !== null ? "&after=" + last + "&run=" + runId : "");
+    stream = new EventSource("/api/stream" + q);
+    stream.onmessage = (e) => { try { take(JSON.parse(e.data)); } catch (err) { /* a torn event: the next has it all */ } };
+    stream.onerror = () => { stream.close(); stream = null; setTimeout(openStream, 1000); };
+  }
+  async function start() {
+    for (;;) {
+      try { await fetchState(""); break; } catch (e) { await new Promise((ok) => setTimeout(ok, 1000)); }
+    }
+    if (mode === "live") openStream();
+  }
+  $("slider").addEventListener("input", (e) => { sliderT = e.target.value; fetchState("?t=" + sliderT).catch(() => {}); });
   $("stop").addEventListener("click", async () => {
     const r = await fetch("/api/stop", { method: "POST", headers: hdr });
     const d = await r.json().catch(() => ({}));
     $("stopmsg").textContent = d.stop ? "STOP sent: ramping out" : ("STOP refused: " + (d.why || r.status));
     if (d.stop) $("stop").disabled = true;
   });
-  // one poll at a time, the next one as soon as this one is drawn but not sooner than 30 ms after the
-  // last start (faster than the 25 Hz publishes, so each one is seen); no timer queue piles up
-  async function pollLoop() {
-    for (;;) {
-      const start = performance.now();
-      await poll();
-      await new Promise((ok) => setTimeout(ok, Math.max(0, 30 - (performance.now() - start))));
-    }
-  }
-  pollLoop();
+  requestAnimationFrame(frame);
+  start();
 })();
