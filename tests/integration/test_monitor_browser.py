@@ -75,7 +75,7 @@ def browser():
 def test_token_is_required_for_every_request(monitor, browser):
     url, _ = monitor
     base, token = url.split("/?token=")
-    for path in ("/", "/static/monitor.js", "/static/uPlot.iife.min.js", "/api/state"):
+    for path in ("/", "/static/monitor.js", "/static/uPlot.iife.min.js", "/api/state", "/api/stream"):
         assert _status(base + path) == 401, path
         assert _status(f"{base}{path}?token={'0' * len(token)}") == 403, path
         assert _status(f"{base}{path}?token={token}") == 200, path
