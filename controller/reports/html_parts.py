@@ -19,8 +19,8 @@ from controller.reports.report_figures import j2_floor_pct
 from controller.reports.run_folder import RunData
 from controller.runtime import telemetry as _tel
 
-__all__ = ["METRIC_INFO", "SHOWN_ELSEWHERE", "table", "metric_rows", "timing_rows", "events_html", "img",
-           "start_time", "badge", "page", "template", "setup_line", "machine_rows", "machine_html", "esc"]
+__all__ = ["METRIC_INFO", "SHOWN_ELSEWHERE", "verdict_html", "table", "metric_rows", "timing_rows", "events_html",
+           "img", "start_time", "badge", "page", "template", "setup_line", "machine_rows", "machine_html", "esc"]
 
 MAX_EVENT_ROWS = 400
 
@@ -40,8 +40,27 @@ METRIC_INFO: dict[str, tuple[str, str, str]] = {
     "loop_delay_ms": ("loop delay", "energy-equivalent delay of the loop", "ms"),
     "floor_nrms_pct": ("floors NRMS", "NRMS error of each floor (floor 1 first)", "%"),
     "floor_peak_pct": ("floors peak", "peak error of each floor (floor 1 first)", "%"),
+    "force_nrms_pct": ("force NRMS", "NRMS error of the measured coupling force vs the reference", "%"),
+    "completed_fraction": ("completed", "share of the record's integration steps that ran", ""),
+    "bad_forces": ("bad forces", "non-finite force readings replaced by the last good one", ""),
+    "peak_reference_floor1_m": ("reference floor 1 peak", "peak floor-1 displacement of the reference "
+                                "solution", "m"),
+    "peak_reference_force_n": ("reference force peak", "peak specimen force of the reference solution", "N"),
 }
-SHOWN_ELSEWHERE = {"noise_floor_pct", "J2_noise_floor_pct", "noise_rms_m", "J1_at_search_limit"}
+# in the verdict, beside J2, or the same number as another row
+SHOWN_ELSEWHERE = {"noise_floor_pct", "J2_noise_floor_pct", "noise_rms_m", "J1_at_search_limit",
+                   "completed_steps", "n_steps"}
+
+
+def verdict_html(cases: Sequence[tuple[str, Any]], machine: str, overall: str) -> str:
+    """The verdict section: ``cases`` are (label, :class:`controller.reports.verdict.CaseVerdict`)."""
+    ok = all(v.ok for _, v in cases)
+    rows = [[label, v.state, v.why, v.figures_text, v.next_step] for label, v in cases]
+    cls = "ok" if ok else "notok"
+    return (f'<h2>Verdict</h2>\n<p class="verdict {cls}"><b>{html.escape(overall)}</b></p>\n'
+            + table(["case", "final state", "why", "figures", "what to do next"], rows, numeric_from=99,
+                    row_class=["" if v.ok else "bad" for _, v in cases])
+            + f'\n<p class="verdict-machine">{html.escape(machine)}</p>')
 
 
 def template(name: str) -> Template:

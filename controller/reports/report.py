@@ -23,6 +23,7 @@ from controller.reports import html_parts as hp
 from controller.reports.numbers import fmt_value
 from controller.reports.report_figures import Figure, collector, j2_floor_pct, run_figures, substructure_figures
 from controller.reports.run_folder import RunData, load_run
+from controller.reports.verdict import case_verdict, machine_line, overall_line
 
 __all__ = ["RunData", "load_run", "build_report", "build_comparison_report"]
 
@@ -70,6 +71,7 @@ def build_report(run_dir: Path) -> Path:
     problems: list[str] = []
     figs = run_figures(run, plots_dir, problems)
     m = run.metrics
+    verdict = case_verdict(run)
     warnings = [] if run.finished else [_warn(
         "<b>run did not finish</b>: metrics.json is missing (the run was killed or crashed); the numbers "
         "below are computed from the telemetry that was written.")]
@@ -81,8 +83,8 @@ def build_report(run_dir: Path) -> Path:
     stalls = stalls_section(m.get("ride_through"), run.column, plots_dir, problems, hp.img, hp.table)
     body = hp.template("run.html").substitute(
         name=html.escape(run.name), start=html.escape(hp.start_time(run)), folder=html.escape(str(run.path)),
-        setup=hp.setup_line(run), machine=hp.machine_html(run.run_info), final_state=hp.badge(run.final_state),
-        abort_reason=(f" — abort reason: <b>{hp.esc(m['abort_reason'])}</b>" if m.get("abort_reason") else ""),
+        setup=hp.setup_line(run), machine=hp.machine_html(run.run_info),
+        verdict=hp.verdict_html([(run.name, verdict)], machine_line(run), overall_line([verdict])),
         warnings="\n".join(warnings),
         tracking=(hp.table(_METRIC_HEADER, hp.metric_rows(tracking)) if tracking else "<p>No tracking metrics.</p>"),
         hybrid=("<h2>Hybrid test: accuracy against the reference solution</h2>\n"
@@ -99,22 +101,31 @@ def build_report(run_dir: Path) -> Path:
 # ------------------------------------------------------------------------------------- comparison
 
 def _comparison_rows(runs: Sequence[RunData]) -> list[list[Any]]:
+    """Each metric once: a hybrid run's J1-J3 and loop figures are the tracking ones (the same RUNNING
+    samples), so its ``rths`` section adds a row only where some run's value differs from its tracking
+    value (then marked "[hybrid]"). Final states and abort reasons are in the verdict above the table."""
     rows: list[list[Any]] = []
-    for section in ("tracking", "rths"):
+    tracking = [r.metrics.get("tracking") or {} for r in runs]
+    hybrid = [r.metrics.get("rths") or {} for r in runs]
+    for section, values in (("tracking", tracking), ("rths", hybrid)):
         keys: list[str] = []
-        for r in runs:
-            for k in (r.metrics.get(section) or {}):
-                if k not in keys and k not in hp.SHOWN_ELSEWHERE:
-                    keys.append(k)
+        for v in values:
+            for k in v:
+                if k in keys or k in hp.SHOWN_ELSEWHERE:
+                    continue
+                if section == "rths" and all(k in t and t[k] == h.get(k) for t, h in zip(tracking, hybrid)
+                                             if k in h):
+                    continue  # the same number as the tracking row
+                keys.append(k)
         keys.sort(key=lambda k: list(hp.METRIC_INFO).index(k) if k in hp.METRIC_INFO else len(hp.METRIC_INFO))
         for k in keys:
             sym, meaning, unit = hp.METRIC_INFO.get(k, (k, "", ""))
             label = f"{sym} ({unit})" if unit else sym
-            if section == "rths" and k in ("J1_ms", "J2_pct", "J3_pct"):
+            if section == "rths" and any(k in t for t in tracking):
                 label += " [hybrid]"
-            rows.append([label] + [(r.metrics.get(section) or {}).get(k) for r in runs])
+            rows.append([label] + [v.get(k) for v in values])
             if section == "tracking" and k == "J2_pct":
-                nf = [j2_floor_pct(r.metrics.get("tracking") or {}) for r in runs]
+                nf = [j2_floor_pct(t) for t in tracking]
                 if any(v is not None for v in nf):
                     rows.append(["J2 noise floor (%)"] + nf)
     for key, q, label in (("lateness_us", "p99", "lateness p99 (µs)"),
@@ -122,9 +133,6 @@ def _comparison_rows(runs: Sequence[RunData]) -> list[list[Any]]:
                           ("compute_us", "p50", "compute p50 (µs)")):
         rows.append([label] + [((r.metrics.get("timing") or {}).get(key) or {}).get(q) for r in runs])
     rows.append(["missed cycles"] + [(r.metrics.get("timing") or {}).get("missed_cycles") for r in runs])
-    rows.append(["final state"] + [r.final_state for r in runs])
-    rows.append(["abort reason"] + [r.metrics.get("abort_reason") for r in runs])
-    rows.append(["finished"] + [r.finished for r in runs])
     return rows
 
 
@@ -201,10 +209,12 @@ def build_comparison_report(run_dirs: Sequence[Path], labels: Sequence[str], out
     warnings += [_warn(html.escape(note)) for note in problems]
     first = next((r for r in runs if r.run_info.get("machine")), None)  # a demo checks the machine once
     title = "Comparison: " + " vs ".join(labels)
+    verdicts = [case_verdict(r) for r in runs]
     body = hp.template("comparison.html").substitute(
-        title=html.escape(title), test=html.escape(runs[0].name),
-        runs=hp.table(["run", "folder", "start", "final state"],
-                      [[lab, str(r.path), hp.start_time(r), r.final_state] for r, lab in zip(runs, labels)],
+        title=html.escape(title),
+        verdict=hp.verdict_html(list(zip(labels, verdicts)), machine_line(first or runs[0]), overall_line(verdicts)),
+        runs=hp.table(["run", "test", "folder", "start"],
+                      [[lab, r.name, str(r.path), hp.start_time(r)] for r, lab in zip(runs, labels)],
                       numeric_from=99),
         machine=hp.machine_html(first.run_info) if first is not None else "", warnings="\n".join(warnings),
         metrics=hp.table(["metric"] + list(labels), _comparison_rows(runs)), settings=_settings_html(runs, labels),

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from pathlib import Path
 
 import numpy as np
@@ -200,7 +199,7 @@ def test_aborted_hybrid_run_without_npz(tmp_path):
     assert _n_images(html) == N_TRACKING_FIGS
     assert "failed" not in html
     assert ">ABORT<" in html
-    assert re.search(r"abort reason: <b>tracking_error</b>", html)
+    assert "(abort reason: tracking_error)" in html  # in the verdict, beside what it means
     assert 'class="bad"' in html  # fault row highlighted
 
 
