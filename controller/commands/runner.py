@@ -136,8 +136,10 @@ def run_test(cfg: TestConfig, *, bus_spec: busmod.BusSpec, out_dir: Path | None,
                 "controller", "lockstep clock" if cfg.test.clock != "realtime" else "--no-rt").as_dict()
         run.write_json("run.json", meta)
         result = loop.execute()
-        if monitor is not None:
-            monitor.publish()  # the final state, for a page that is open
+        if monitor is not None:  # the final state and why, for a page that is open
+            monitor.attach(lambda: {**loop_snapshot(loop), "final_state": result.final_state,
+                                    "abort_reason": result.abort_reason})
+            monitor.publish()
             meta["monitor"] = {"publishes": monitor.sent, "dropped": monitor.dropped,
                                "stop_requests": monitor.stop_requests}
             run.write_json("run.json", meta)

@@ -202,14 +202,15 @@ def setup_line(run: RunData) -> str:
     return " · ".join(html.escape(b) for b in bits)
 
 
-def machine_rows(info: dict) -> list[list[Any]]:
-    """The machine check and real-time setup recorded in run.json (controller.commands.machine_probe)."""
+def machine_rows(info: dict, *, verdict_row: bool = True) -> list[list[Any]]:
+    """The machine check and real-time setup recorded in run.json (controller.commands.machine_probe);
+    without ``verdict_row`` where the report's verdict section says it already."""
     machine = info.get("machine") or {}
     facts = machine.get("facts") or {}
     probe = machine.get("probe") or {}
     verdict = machine.get("verdict") or {}
     rows: list[list[Any]] = []
-    if verdict:
+    if verdict and verdict_row:
         rows.append(["verdict", str(verdict.get("headline", ""))
                      + ("" if not verdict.get("reasons") else ": " + "; ".join(verdict["reasons"]))])
     if probe:
@@ -240,7 +241,8 @@ def machine_rows(info: dict) -> list[list[Any]]:
 
 
 def machine_html(info: dict) -> str:
-    rows = machine_rows(info)
+    """The machine table of a report (its verdict is in the report's verdict section)."""
+    rows = machine_rows(info, verdict_row=False)
     return table(["machine", ""], rows, numeric_from=99) if rows else ""
 
 

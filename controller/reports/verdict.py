@@ -109,14 +109,16 @@ def case_verdict(run: RunData) -> CaseVerdict:
             f" beside its noise floor ({floor:.2f} %)" if isinstance(floor, (int, float)) else "")
         return CaseVerdict(state, "ran to the end of its target", figures, text, nxt)
     why, nxt = REASONS.get(str(reason), (f"aborted: {reason}", "see the abort detail and the events below"))
-    if reason == "rig_fault" and m.get("rig_first_fault"):
-        why += f" ({m['rig_first_fault']})"
+    detail = str(m.get("abort_detail") or "")
+    first_fault = m.get("rig_first_fault")
+    if reason == "rig_fault" and first_fault:
+        if str(first_fault) not in detail:
+            why += f" ({first_fault})"
         if machine_caused_abort(m):
             nxt = MACHINE_NEXT
     if reason in REASONS:
-        why += f" (abort reason: {reason})"
-    detail = m.get("abort_detail")
-    if detail:
+        why += f" (abort reason: {reason}" + (f": {detail})" if detail else ")")
+    elif detail:
         why += f" — {detail}"
     figures, text = _figures(run, complete=False)
     return CaseVerdict(str(state), why, figures, text, nxt)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import time
 import urllib.error
@@ -118,6 +119,13 @@ def test_page_follows_a_lockstep_run_and_its_stop_ramps_out(monitor, browser, tm
     finally:
         _stop(run)
     assert "STOP sent" in browser.evaluate("document.getElementById('stopmsg').textContent")
+    # the run's last publish carries its final state and why: the page shows them
+    final = "document.getElementById('numbers').innerText"
+    deadline = time.monotonic() + 20
+    while "interrupted" not in browser.evaluate(final):
+        assert time.monotonic() < deadline, browser.evaluate(final)
+        time.sleep(0.2)
+    assert re.search(r"final state\s+ABORT", browser.evaluate(final))
     metrics = json.loads(out)
     assert metrics["final_state"] == "ABORT" and metrics["abort_reason"] == "interrupted", metrics
     run_dir = Path(metrics["run_dir"])
@@ -161,6 +169,31 @@ def test_finished_run_replays_with_a_time_slider(tmp_path, browser):
         _stop(proc)
     assert float(end) > 3.0 and float(at_one) == pytest.approx(1.0), (end, at_one)
     assert state == "RAMP_IN" or state == "RUNNING", state  # 1 s in: ramp-in is 0.5 s, so RUNNING
+
+
+@needs_chromium
+def test_page_follows_consecutive_tests_each_as_its_own_run(monitor, browser, tmp_path):
+    """What a demo does (its cases one after another, each with its own publisher): the page shows
+    each test by name and starts its plots afresh, from the new test's first samples."""
+    url, env = monitor
+    browser.navigate(url, settle_s=2.0)
+    seen = []
+    for name in ("first test", "second test"):
+        out = subprocess.run([*start_args("rths"), "run", str(SINE), *LOCKSTEP, "--set", "target.duration_s=4",
+                              "--set", f"test.name={name}", "--out", str(tmp_path / "runs")],
+                             capture_output=True, text=True, timeout=180, env={**os.environ, **env})
+        assert out.returncode == 0, out.stderr
+        deadline = time.monotonic() + 20
+        while not browser.evaluate("document.getElementById('title').textContent").startswith(name):
+            assert time.monotonic() < deadline, browser.evaluate("document.getElementById('title').textContent")
+            time.sleep(0.2)
+        time.sleep(1.0)  # the last events drawn
+        seen.append(browser.evaluate("window.rthsStats()"))
+    first, second = seen
+    assert second["run_id"] == first["run_id"] + 1
+    # the second window holds the second test only: from its start (ramp-in from t = 0), not 4 s + later
+    assert second["window_t_s"][0] < 0.1 and first["window_t_s"][1] > 3.5, seen
+    assert "DONE" in browser.evaluate("document.getElementById('numbers').innerText")
 
 
 def start_args(name: str) -> list[str]:

@@ -68,7 +68,7 @@ def _run(metrics: dict, **kw) -> RunData:
 def test_each_abort_reason_says_why_and_what_next(reason, first_fault, why, next_step):
     v = case_verdict(_run({"final_state": "ABORT", "abort_reason": reason, "rig_first_fault": first_fault,
                            "running_cycles": 2500, "abort_detail": "at cycle 2700"}, dt_s=1e-3))
-    assert v.state == "ABORT" and why in v.why and v.why.endswith("at cycle 2700")
+    assert v.state == "ABORT" and why in v.why and "at cycle 2700" in v.why
     assert next_step in v.next_step
     assert v.figures == "partial" and "only the 2.5 s that ran" in v.figures_text and not v.ok
 
@@ -103,11 +103,15 @@ def _hybrid_like_a_real_one(path: Path, **kw) -> Path:
 def test_comparison_shows_each_metric_once_after_the_verdict(tmp_path):
     runs = [_hybrid_like_a_real_one(tmp_path / "a"), _hybrid_like_a_real_one(tmp_path / "b", delay_cycles=3),
             make_run(tmp_path / "c", hybrid=True, abort_at=2000)]
+    info = json.loads((runs[0] / "run.json").read_text())
+    info["machine"] = {"verdict": {"headline": "MARGINAL", "reasons": ["steal 4.2 %"]}}
+    (runs[0] / "run.json").write_text(json.dumps(info))
     html = build_comparison_report(runs, ["one", "two", "three"], tmp_path / "cmp.html").read_text()
     assert html.index("<h2>Verdict</h2>") < html.index("<h2>Metrics side by side</h2>")
     verdict = _section(html, "Verdict")
     assert "2 of 3 DONE, figures valid for 2 of 3" in verdict
     assert verdict.count('<tr class="bad">') == 1 and "partial" in verdict
+    assert "machine check: MARGINAL: steal 4.2 %" in verdict and html.count("steal 4.2 %") == 1
     labels = _first_column(_section(html, "Metrics side by side"))
     assert len(labels) == len(set(labels)), labels
     for label in ("J1 (ms)", "J2 (%)", "J3 (%)", "loop", "loop delay (ms)", "J4 (%)", "force NRMS (%)"):

@@ -57,7 +57,8 @@
     return { draws: updates, received: received, last_seq: latest ? latest.seq : null, drawn_seq: drawnSeq,
              median_interval_ms: g.length ? g[Math.floor(g.length / 2)] : null,
              p90_interval_ms: g.length ? g[Math.floor(0.9 * g.length)] : null,
-             median_draw_ms: med(drawMs), transport: stream ? "stream" : "poll",
+             median_draw_ms: med(drawMs), transport: stream ? "stream" : "poll", run_id: runId,
+             window_t_s: buf.t_s && buf.t_s.length ? [buf.t_s[0], buf.t_s[buf.t_s.length - 1]] : null,
              visibility: document.visibilityState };
   };
   // live: each event has the samples after the last one the page has; the page keeps 10 s of them
