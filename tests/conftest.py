@@ -66,11 +66,34 @@ def program(name: str) -> list[str]:
     return [sys.executable, "-m", module]
 
 
+# Every program a test starts, so that none outlives its test (the fixture below): a test that failed
+# between start and stop once left six real-time rig-sims at SCHED_FIFO on CPU 0 for half an hour,
+# under every real-time run that came after them.
+_STARTED: list[subprocess.Popen] = []
+
+
+def track(proc: subprocess.Popen) -> subprocess.Popen:
+    """Register a started program with the no-leftover fixture; returns it."""
+    _STARTED.append(proc)
+    return proc
+
+
+@pytest.fixture(autouse=True)
+def _no_program_outlives_its_test():
+    first = len(_STARTED)
+    yield
+    for proc in _STARTED[first:]:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    del _STARTED[first:]
+
+
 def start(name: str, *args: str, env: dict | None = None, **kw) -> subprocess.Popen:
     e = dict(os.environ)
     e.update(env or {})
-    return subprocess.Popen(program(name) + list(args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=e, **kw)
+    return track(subprocess.Popen(program(name) + list(args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True, env=e, **kw))
 
 
 def wait_ready(proc: subprocess.Popen, timeout_s: float = 30.0, marker: str = "ready") -> str:

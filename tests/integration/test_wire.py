@@ -133,16 +133,23 @@ def test_ping_over_vcan0():
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signals_exit_cleanly_and_release_the_hub(hub_port, sig):
     rig = start("rig-sim", "run", "--interface", "hub")
-    wait_ready(rig)
-    ping = start("rths", "ping", "--interface", "hub", "--count", "100000", "--rate", "1000")
-    # the signal must reach a ping that is talking to the rig (its first line says so), not one still
-    # importing numpy: on a loaded machine that takes longer than any fixed sleep
-    wait_ready(ping, timeout_s=60.0, marker="the rig answers")
-    time.sleep(1.0)
-    ping.send_signal(sig)
-    _, ping_err = ping.communicate(timeout=20)
-    rig.send_signal(sig)
-    _, rig_err = rig.communicate(timeout=20)
+    ping = None
+    try:
+        wait_ready(rig)
+        ping = start("rths", "ping", "--interface", "hub", "--count", "100000", "--rate", "1000")
+        # the signal must reach a ping that is talking to the rig (its first line says so), not one
+        # still importing numpy: on a loaded machine that takes longer than any fixed sleep
+        wait_ready(ping, timeout_s=60.0, marker="the rig answers")
+        time.sleep(1.0)
+        ping.send_signal(sig)
+        _, ping_err = ping.communicate(timeout=20)
+        rig.send_signal(sig)
+        _, rig_err = rig.communicate(timeout=20)
+    finally:  # a failed wait must not leave a real-time rig-sim running after the test
+        for proc in (ping, rig):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
     for name, proc, err in (("rths ping", ping, ping_err), ("rig-sim", rig, rig_err)):
         assert "Traceback" not in err, f"{name}: {err}"
         assert proc.returncode in (0, 130), f"{name} exited {proc.returncode}: {err}"

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from controller.runtime.telemetry import read_events, read_frames, read_telemetry
-from tests.conftest import REPO, program
+from tests.conftest import REPO, program, track
 
 FILES = Path(__file__).resolve().parent / "files"
 HYBRID = FILES / "hybrid_short.toml"
@@ -87,8 +87,8 @@ def _start(name: str, args: list[str], stderr_path: Path) -> subprocess.Popen:
     """One of our programs with stdout piped and stderr to a file (a long or noisy run must never block
     on a full stderr pipe)."""
     with open(stderr_path, "w") as err:
-        return subprocess.Popen(program(name) + args, stdout=subprocess.PIPE, stderr=err, text=True,
-                                env=dict(os.environ))
+        return track(subprocess.Popen(program(name) + args, stdout=subprocess.PIPE, stderr=err, text=True,
+                                      env=dict(os.environ)))
 
 
 def start_controller(test: Path, out: Path, *extra: str) -> subprocess.Popen:
