@@ -47,6 +47,7 @@ import numpy as np
 from controller.substructure.ground_motions import ELCENTRO, GroundMotion, load_motion, transform
 from controller.substructure.hybrid import HybridSubstructure
 from controller.substructure.models import StructureConfig, build_model
+from controller.substructure.opensees_engine import OpenSeesSubstructure
 from controller.substructure.reference import ReferenceSolution
 from rths_common.errors import ConfigError
 from rths_common.tomlconfig import from_mapping, param
@@ -141,7 +142,7 @@ class HybridSource:
     finite one and counted in :attr:`bad_forces`. Both calls are O(1).
     """
 
-    def __init__(self, substructure: HybridSubstructure, *, noise_rms_m: float | None = None,
+    def __init__(self, substructure: HybridSubstructure | OpenSeesSubstructure, *, noise_rms_m: float | None = None,
                  tare_force: bool = False, config: HybridConfig | None = None):
         self.sub = substructure
         self.config = config
@@ -269,8 +270,10 @@ def build_hybrid_source(cfg, base_dir: Path | None) -> HybridSource:
     """
     hcfg = hybrid_config_from_mapping(cfg.hybrid)
     motion = load_record(hcfg, base_dir)
-    model = build_model(hcfg.structure)
     dt_s = 1.0 / cfg.test.rate_hz
+    if hcfg.structure.engine == "opensees":
+        return _opensees_source(hcfg, motion, dt_s, base_dir)
+    model = build_model(hcfg.structure)
     try:
         sub = HybridSubstructure(model, motion, dt_ctrl_s=dt_s, n_sub=hcfg.n_sub, integrator=hcfg.integrator)
     except ConfigError as err:
@@ -280,4 +283,24 @@ def build_hybrid_source(cfg, base_dir: Path | None) -> HybridSource:
         raise err.located(key_prefix="hybrid") from None
     log.info("hybrid: %s, %s x %g, %d steps of %g ms (n_sub %d, %s)", model.name or "custom",
              motion.name, hcfg.scale, sub.n_steps, sub.dt_int_s * 1e3, hcfg.n_sub, hcfg.integrator)
+    return HybridSource(sub, noise_rms_m=hcfg.noise_rms_m, tare_force=hcfg.tare_force, config=hcfg)
+
+
+def _opensees_source(hcfg: HybridConfig, motion: GroundMotion, dt_s: float, base_dir: Path | None) -> HybridSource:
+    """``engine = "opensees"``: the model script integrated by OpenSees' CentralDifference."""
+    from controller.config.opensees_script import load_model_script
+    from controller.substructure.opensees_engine import OpenSeesSubstructure, import_opensees
+
+    if hcfg.integrator != "central_difference":
+        raise ConfigError(f"engine 'opensees' integrates with OpenSees' CentralDifference: expected "
+                          f"hybrid.integrator = 'central_difference', got {hcfg.integrator!r}", key="hybrid.integrator")
+    ops = import_opensees()
+    assert hcfg.structure.script is not None  # StructureConfig.validate
+    script = load_model_script(hcfg.structure.script, base_dir)
+    try:
+        sub = OpenSeesSubstructure(script, motion, dt_ctrl_s=dt_s, n_sub=hcfg.n_sub, ops=ops)
+    except ConfigError as err:
+        raise err.located(key_prefix="hybrid.structure") from None
+    log.info("hybrid: OpenSees model %s, %s x %g, %d steps of %g ms (n_sub %d, CentralDifference)",
+             script.source, motion.name, hcfg.scale, sub.n_steps, sub.dt_int_s * 1e3, hcfg.n_sub)
     return HybridSource(sub, noise_rms_m=hcfg.noise_rms_m, tare_force=hcfg.tare_force, config=hcfg)

@@ -314,7 +314,11 @@ class StructureConfig:
     ``integration_step_s`` apply; the other keys must be left out.
     """
 
-    preset: str = param("vrths_case1", choices=PRESETS, doc="shipped structure, or 'custom'")
+    engine: str = param("native", choices=("native", "opensees"),
+                        doc="'native' (the models here) or 'opensees' (an openseespy model script)")
+    script: str | None = param(None, doc="engine 'opensees': the model script (build(ops), specimen(ops, node, "
+                                         "dof); docs/opensees.md), relative to the test file")
+    preset: str = param("vrths_case1", choices=PRESETS, doc="shipped structure, or 'custom' (engine 'native')")
     masses_kg: tuple[float, ...] | None = param(None, unit="kg", gt=0, doc="floor masses, floor 1 first")
     storey_stiffnesses_n_per_m: tuple[float, ...] | None = param(
         None, unit="N/m", gt=0, doc="storey stiffnesses, ground storey first (shear building)")
@@ -331,6 +335,17 @@ class StructureConfig:
 
     def validate(self) -> None:
         custom_keys = ("masses_kg", "storey_stiffnesses_n_per_m", "stiffness_n_per_m")
+        if self.engine == "opensees":
+            if not self.script:
+                raise ConfigError("engine = 'opensees' needs script = 'model.py' (an openseespy model script)",
+                                  key="script")
+            for key in custom_keys:
+                if getattr(self, key) is not None:
+                    raise ConfigError(f"'{key}' applies only to engine 'native' (the OpenSees model script "
+                                      f"defines the structure)", key=key)
+            return
+        if self.script is not None:
+            raise ConfigError("'script' applies only with engine = 'opensees'", key="script")
         if self.preset != "custom":
             for key in custom_keys:
                 if getattr(self, key) is not None:

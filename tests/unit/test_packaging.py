@@ -139,9 +139,9 @@ def test_a_run_folder_is_written_without_the_cli_or_the_bus(tmp_path):
 
 def test_ci_checks_before_the_tests_with_pinned_versions():
     """.ci/run installs from constraints.txt and runs ruff and mypy before pytest; constraints.txt pins
-    every dependency and every extra's package to one version inside its range."""
+    every dependency and every extra's package to one version inside its range (the [opensees] extra too)."""
     ci = (REPO / ".ci" / "run").read_text()
-    assert "-c constraints.txt" in ci and "'.[test,dev]'" in ci
+    assert "-c constraints.txt" in ci and "'.[test,dev,opensees]'" in ci
     pytest_at = ci.index("\npython -m pytest")
     assert -1 < ci.find("\nruff check .") < pytest_at and -1 < ci.find("\nmypy") < pytest_at
     pins = {}
