@@ -50,3 +50,23 @@ def test_opensees_vrths_partition_reproduces_the_native_lockstep_run(tmp_path):
     assert native["peak_reference_floor1_m"] > 5e-3  # the strong motion is in the comparison
     for key in ("J4_pct", "J5_pct", "J6_pct", "J7_pct", "J8_pct", "J9_pct"):
         assert abs(opensees[key] - native[key]) < 0.1, (key, opensees[key], native[key])
+
+
+def test_yielding_frame_from_opensees_runs_in_lockstep_against_its_opensees_reference(tmp_path):
+    """The shipped nonlinear case (Steel02 storeys, 100 % El Centro; 10 s of it here): the hybrid test
+    yields as its OpenSees reference does and J4-J9 stay within 5 %: the tracking error (J2 ~1.5 %)
+    enters the structure through the specimen, a third of storey 1's stiffness.
+
+    Yielding, not an elastic response: the same frame kept elastic peaks at 2.55 yield drifts in storey
+    1 (3.19 mm against 1.25 mm, the script's STOREY_K/STOREY_FY with Fy raised to 1e9); the yielding
+    frame reaches about 6, so more than 4 can only come from the storeys' hysteresis."""
+    import numpy as np
+
+    path = scenario_path("hybrid_steel02_elcentro_opensees.toml")
+    m = _metrics(path, tmp_path, "steel02")
+    for key in ("J4_pct", "J5_pct", "J6_pct", "J7_pct", "J8_pct", "J9_pct"):
+        assert m[key] < 5.0, (key, m[key])
+    z = np.load(tmp_path / "steel02" / "substructure.npz")
+    yield_drift_m = 5.0e3 / 4.0e6  # storey 1 of opensees/steel02_frame.py
+    assert np.max(np.abs(z["reference_floors_m"][:, 0])) > 4 * yield_drift_m
+    assert np.max(np.abs(z["floors_m"][:, 0])) > 4 * yield_drift_m
