@@ -47,6 +47,7 @@ import numpy as np
 from controller.substructure.ground_motions import ELCENTRO, GroundMotion, load_motion, transform
 from controller.substructure.hybrid import HybridSubstructure
 from controller.substructure.models import StructureConfig, build_model
+from controller.substructure.multirate import MultiRateSubstructure
 from controller.substructure.opensees_engine import OpenSeesSubstructure
 from controller.substructure.reference import ReferenceSolution
 from rths_common.errors import ConfigError
@@ -142,7 +143,8 @@ class HybridSource:
     finite one and counted in :attr:`bad_forces`. Both calls are O(1).
     """
 
-    def __init__(self, substructure: HybridSubstructure | OpenSeesSubstructure, *, noise_rms_m: float | None = None,
+    def __init__(self, substructure: HybridSubstructure | OpenSeesSubstructure | MultiRateSubstructure, *,
+                 noise_rms_m: float | None = None,
                  tare_force: bool = False, config: HybridConfig | None = None):
         self.sub = substructure
         self.config = config
@@ -208,6 +210,8 @@ class HybridSource:
         out: dict[str, Any] = {"completed_steps": int(self.sub.step_index), "n_steps": int(self.sub.n_steps),
                                "completed_fraction": self.sub.step_index / self.sub.n_steps,
                                "bad_forces": self.bad_forces}
+        if isinstance(self.sub, MultiRateSubstructure):
+            out["late_steps"] = self.sub.late_steps  # worker results not ready at ready_substep (waited for)
         if self.noise_rms_m is not None:
             out["noise_rms_m"] = self.noise_rms_m
         target = np.asarray(running["target_m"][:n], float)
@@ -297,10 +301,45 @@ def _opensees_source(hcfg: HybridConfig, motion: GroundMotion, dt_s: float, base
     ops = import_opensees()
     assert hcfg.structure.script is not None  # StructureConfig.validate
     script = load_model_script(hcfg.structure.script, base_dir)
+    st = hcfg.structure
+    sub: OpenSeesSubstructure | MultiRateSubstructure
     try:
-        sub = OpenSeesSubstructure(script, motion, dt_ctrl_s=dt_s, n_sub=hcfg.n_sub, ops=ops)
+        if st.worker == "inline" and st.ready_substep is None:
+            sub = OpenSeesSubstructure(script, motion, dt_ctrl_s=dt_s, n_sub=hcfg.n_sub, ops=ops)
+        else:
+            sub = _multirate(hcfg, script, motion, dt_s, ops)
     except ConfigError as err:
-        raise err.located(key_prefix="hybrid.structure") from None
-    log.info("hybrid: OpenSees model %s, %s x %g, %d steps of %g ms (n_sub %d, CentralDifference)",
-             script.source, motion.name, hcfg.scale, sub.n_steps, sub.dt_int_s * 1e3, hcfg.n_sub)
+        located = err.key and err.key.startswith("hybrid.")
+        raise (err if located else err.located(key_prefix="hybrid.structure")) from None
+    log.info("hybrid: OpenSees model %s, %s x %g, %d steps of %g ms (n_sub %d, CentralDifference, worker %s)",
+             script.source, motion.name, hcfg.scale, sub.n_steps, sub.dt_int_s * 1e3, hcfg.n_sub, st.worker)
     return HybridSource(sub, noise_rms_m=hcfg.noise_rms_m, tare_force=hcfg.tare_force, config=hcfg)
+
+
+def _multirate(hcfg: HybridConfig, script, motion: GroundMotion, dt_s: float, ops) -> MultiRateSubstructure:
+    """The multi-rate driver over a worker process (or, for a deterministic check of the schedule, inline)."""
+    from controller.substructure.ground_motions import resample
+    from controller.substructure.multirate import InlineStepper
+    from controller.substructure.opensees_engine import OpenSeesStepper, opensees_reference
+
+    dt_int = dt_s * hcfg.n_sub
+    acc = resample(motion, dt_int).acc_m_per_s2
+    stepper: Any
+    if hcfg.structure.worker == "process":
+        from controller.runtime.opensees_worker import ProcessStepper
+
+        stepper = ProcessStepper(script.source, acc, dt_int)
+        attach, m_e = stepper.attach, stepper.specimen_mass_kg
+    else:
+        inline = OpenSeesStepper(script, acc, dt_int, ops=ops)
+        attach, m_e = inline.attach, inline.specimen_mass_kg
+        stepper = InlineStepper(inline)
+
+    def reference() -> ReferenceSolution:
+        if isinstance(stepper, InlineStepper):
+            inline.invalidate()
+        return opensees_reference(ops, script, acc, dt_int, n_sub=hcfg.n_sub)
+
+    return MultiRateSubstructure(stepper, acc, dt_ctrl_s=dt_s, n_sub=hcfg.n_sub, n_floors=len(attach.floors),
+                                 dof=attach.floor_index, specimen_mass_kg=m_e,
+                                 ready_substep=hcfg.structure.ready_substep, reference=reference)

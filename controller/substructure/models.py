@@ -318,6 +318,11 @@ class StructureConfig:
                         doc="'native' (the models here) or 'opensees' (an openseespy model script)")
     script: str | None = param(None, doc="engine 'opensees': the model script (build(ops), specimen(ops, node, "
                                          "dof); docs/opensees.md), relative to the test file")
+    worker: str = param("inline", choices=("inline", "process"),
+                        doc="engine 'opensees': integrate in the loop's process ('inline') or in a worker process "
+                            "(multi-rate, docs/opensees.md)")
+    ready_substep: int | None = param(None, ge=1, doc="engine 'opensees', multi-rate: the sub-step at which the "
+                                                      "worker's step is needed (default n_sub)")
     preset: str = param("vrths_case1", choices=PRESETS, doc="shipped structure, or 'custom' (engine 'native')")
     masses_kg: tuple[float, ...] | None = param(None, unit="kg", gt=0, doc="floor masses, floor 1 first")
     storey_stiffnesses_n_per_m: tuple[float, ...] | None = param(
@@ -344,8 +349,9 @@ class StructureConfig:
                     raise ConfigError(f"'{key}' applies only to engine 'native' (the OpenSees model script "
                                       f"defines the structure)", key=key)
             return
-        if self.script is not None:
-            raise ConfigError("'script' applies only with engine = 'opensees'", key="script")
+        for key, default in (("script", None), ("worker", "inline"), ("ready_substep", None)):
+            if getattr(self, key) != default:
+                raise ConfigError(f"'{key}' applies only with engine = 'opensees'", key=key)
         if self.preset != "custom":
             for key in custom_keys:
                 if getattr(self, key) is not None:

@@ -40,8 +40,8 @@ from controller.substructure.ground_motions import GroundMotion, resample
 from controller.substructure.reference import ReferenceSolution
 from rths_common.errors import ConfigError
 
-__all__ = ["ModelScript", "AttachPoint", "OpenSeesSubstructure", "opensees_reference", "import_opensees",
-           "OPENSEES_EXTRA_HINT"]
+__all__ = ["ModelScript", "AttachPoint", "OpenSeesStepper", "OpenSeesSubstructure", "opensees_reference",
+           "import_opensees", "OPENSEES_EXTRA_HINT"]
 
 OPENSEES_EXTRA_HINT = ("engine 'opensees' needs openseespy, the optional extra [opensees]: "
                        "pip install -e '.[opensees]' (its Linux wheel needs the system BLAS and LAPACK: "
@@ -158,6 +158,64 @@ def _analysis(ops: ModuleType, attach: AttachPoint) -> None:
     ops.system(attach.system)
 
 
+class OpenSeesStepper:
+    """The OpenSees side of the hybrid step: one model, one ``CentralDifference`` step per call.
+
+    ``step(load_n)`` imposes ``load_n`` at the attach DOF (beside the ground motion), integrates from
+    ``t_i`` to ``t_{i+1}`` and returns the floors' displacements at ``t_{i+1}``. :class:`OpenSeesSubstructure`
+    calls it in the loop's thread; a worker process (``controller/runtime/opensees_worker.py``) calls
+    the same code for the multi-rate driver.
+    """
+
+    def __init__(self, script: ModelScript, ground_acc_m_per_s2: np.ndarray, dt_int_s: float, *, ops: ModuleType):
+        self.ops = ops
+        self.script = script
+        self.dt_int_s = float(dt_int_s)
+        self.ground_acc_m_per_s2 = np.asarray(ground_acc_m_per_s2, float)
+        # m_e: what specimen() adds at the attach DOF (the ground inertia the numerical side carries)
+        self.specimen_mass_kg = 0.0
+        if script.specimen is not None:
+            _, self.specimen_mass_kg, _ = _build(ops, script, with_specimen=True)
+        self.attach = _build(ops, script, with_specimen=False)[0]
+        self._model_built = True
+        self._out = np.zeros(len(self.attach.floors))
+        self.step_index = 0
+
+    def reset(self) -> None:
+        """A fresh model at rest at t = 0 (OpenSees cannot go back in time: rebuilt unless just built)."""
+        ops, a = self.ops, self.attach
+        if not self._model_built:
+            _build(ops, self.script, with_specimen=False)
+        self._model_built = False
+        _ground_pattern(ops, self.ground_acc_m_per_s2, self.dt_int_s, a.dof)
+        ops.timeSeries("Constant", _TS_CONST)
+        ops.pattern("Plain", _PAT_FORCE, _TS_CONST)
+        ops.load(a.node, *([0.0] * ops.getNDF(a.node)[0]))
+        ops.parameter(_PARAM_FORCE, "loadPattern", _PAT_FORCE, "loadAtNode", a.node, a.dof)
+        _analysis(ops, a)
+        ops.algorithm("Linear")
+        ops.integrator("CentralDifference")
+        ops.analysis("Transient")
+        self.step_index = 0
+
+    def step(self, load_n: float) -> np.ndarray:
+        """Integrate one step with ``load_n`` at the attach DOF; the floors at the new step (reused array)."""
+        ops = self.ops
+        ops.updateParameter(_PARAM_FORCE, load_n)
+        if ops.analyze(1, self.dt_int_s) != 0:
+            raise FloatingPointError(f"OpenSees failed at integration step {self.step_index + 1}")
+        self.step_index += 1
+        out = self._out
+        disp = ops.nodeDisp
+        for j, (n, d) in enumerate(self.attach.floors):
+            out[j] = disp(n, d)
+        return out
+
+    def invalidate(self) -> None:
+        """The model was wiped (the reference): the next reset() rebuilds it."""
+        self._model_built = False
+
+
 class OpenSeesSubstructure:
     """The numerical substructure as an OpenSees model, advanced one integration step at a time.
 
@@ -199,51 +257,20 @@ class OpenSeesSubstructure:
         if self.n_steps < 1:
             raise ConfigError("the ground motion is shorter than one integration step", key="motion")
         self.n_substeps = self.n_steps * n_sub
-        # m_e: what specimen() adds at the attach DOF (the ground inertia the numerical side carries)
-        self.specimen_mass_kg = 0.0
-        if script.specimen is not None:
-            _, self.specimen_mass_kg, _ = _build(ops, script, with_specimen=True)
-        self.attach = _build(ops, script, with_specimen=False)[0]
+        self.stepper = OpenSeesStepper(script, self.ground_acc_m_per_s2, self.dt_int_s, ops=ops)
+        self.specimen_mass_kg = self.stepper.specimen_mass_kg
+        self.attach = self.stepper.attach
         self.dof = self.attach.floor_index
         self.name = script.source
         self.time_s = np.arange(self.n_steps + 1) * self.dt_int_s
         self.disp_m = np.zeros((self.n_steps + 1, len(self.attach.floors)))
         self.specimen_force_n = np.zeros(self.n_steps + 1)
-        self._model_built = True
         self.reset()
-
-    # ------------------------------------------------------------------ the OpenSees side
-    def _setup_analysis(self) -> None:
-        ops, a = self.ops, self.attach
-        if not self._model_built:
-            _build(ops, self.script, with_specimen=False)
-        self._model_built = False  # the next reset() rebuilds: OpenSees cannot go back in time
-        _ground_pattern(ops, self.ground_acc_m_per_s2, self.dt_int_s, a.dof)
-        ops.timeSeries("Constant", _TS_CONST)
-        ops.pattern("Plain", _PAT_FORCE, _TS_CONST)
-        load = [0.0] * ops.getNDF(a.node)[0]
-        ops.load(a.node, *load)
-        ops.parameter(_PARAM_FORCE, "loadPattern", _PAT_FORCE, "loadAtNode", a.node, a.dof)
-        _analysis(ops, a)
-        ops.algorithm("Linear")
-        ops.integrator("CentralDifference")
-        ops.analysis("Transient")
-
-    def _step(self, load_n: float) -> None:
-        ops = self.ops
-        ops.updateParameter(_PARAM_FORCE, load_n)
-        if ops.analyze(1, self.dt_int_s) != 0:
-            raise FloatingPointError(f"OpenSees failed at integration step {self.step_index + 1}")
-
-    def _read_floors(self, out: np.ndarray) -> None:
-        disp = self.ops.nodeDisp
-        for j, (n, d) in enumerate(self.attach.floors):
-            out[j] = disp(n, d)
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
         """Back to rest before step 0 (a fresh model); step 0 (at rest, force 0) is completed at once."""
-        self._setup_analysis()
+        self.stepper.reset()
         self.disp_m[:] = 0.0
         self.specimen_force_n[:] = 0.0
         self._next = np.zeros(len(self.attach.floors))
@@ -255,8 +282,7 @@ class OpenSeesSubstructure:
         self.disp_m[k] = self._next           # x_k, predicted one step ago (at rest for k = 0)
         self.specimen_force_n[k] = measured_force_n
         if k < self.n_steps:
-            self._step(-(self.specimen_mass_kg * self._ground_acc[k] + measured_force_n))
-            self._read_floors(self._next)     # x_{k+1}
+            self._next[:] = self.stepper.step(-(self.specimen_mass_kg * self._ground_acc[k] + measured_force_n))
         d = self.dof
         self._x0 = float(self.disp_m[k, d])
         self._dx = float(self._next[d]) - self._x0
@@ -302,7 +328,7 @@ class OpenSeesSubstructure:
 
         Wipes the hybrid model (call it after the run).
         """
-        self._model_built = False
+        self.stepper.invalidate()
         return opensees_reference(self.ops, self.script, self.ground_acc_m_per_s2, self.dt_int_s,
                                   n_sub=self.n_sub, substeps=self.reference_substeps)
 

@@ -6,8 +6,8 @@ springs (bilinear with Menegotto-Pinto transitions: initial stiffness ``STOREY_K
 *initial* stiffness (a constant damping matrix, as an explicit scheme wants). Under 100 % El Centro
 the storeys yield: in the OpenSees reference (the complete structure) the peak storey drifts are
 6.0, 1.8 and 1.06 times the yield drifts, floor 1 peaks at 7.6 mm and the specimen at 8.9 kN, and
-the frame ends with a permanent set (0.1 / 0.46 / 0.52 mm). The specimen in parallel with storey 1 is the default rig's (the vRTHS one:
-29.13 kg, 1.19e6 N/m, 0.97 %), linear. Contract: docs/opensees.md.
+the frame ends with a permanent set (0.1 / 0.46 / 0.52 mm). The specimen in parallel with storey 1
+is the default rig's (the vRTHS one: 29.13 kg, 1.19e6 N/m, 0.97 %), linear. Contract: docs/opensees.md.
 """
 import math
 
