@@ -90,6 +90,7 @@ class ProcessStepper:
         _, self.attach, self.specimen_mass_kg = msg
         self.pid = self._proc.pid
         self.steps = 0
+        self._pending = 0
 
     def _reply(self) -> Any:
         kind, value = self._conn.recv()
@@ -98,18 +99,25 @@ class ProcessStepper:
         return value
 
     def reset(self) -> None:
+        """A fresh model; a step submitted and never taken (a reset mid-interval) is drained first, so
+        its reply cannot be mistaken for the reset's."""
+        while self._pending:
+            self.result()
         self._conn.send("reset")
         self._reply()
 
     def submit(self, load_n: float) -> None:
         self._conn.send(load_n)
+        self._pending += 1
         self.steps += 1
 
     def ready(self) -> bool:
         return self._conn.poll(0)
 
     def result(self) -> np.ndarray:
-        return self._reply()
+        out = self._reply()
+        self._pending -= 1
+        return out
 
     def close(self) -> None:
         """Ask the child to leave; terminate it if it does not within 2 s."""

@@ -118,8 +118,10 @@ def test_the_worker_process_computes_what_the_inline_stepper_does(motion):
     proc = ProcessStepper(str(VRTHS_SCRIPT), acc, 4e-3)
     try:
         assert proc.specimen_mass_kg == pytest.approx(SPECIMEN.mass_kg, rel=1e-12)
-        t_proc, _ = run_ideal(multirate(motion, 4, 4, stepper=proc))
-        assert proc.steps == acc.size - 1  # one step per integration step, none after the last
+        sub = multirate(motion, 4, 4, stepper=proc)
+        sub.reset()  # as HybridSource does before a run: step 0 was submitted and not taken yet
+        t_proc, _ = run_ideal(sub)
+        assert proc.steps == 2 + (acc.size - 2)  # step 0 twice (construction, reset), then one per step
     finally:
         proc.close()
     assert not proc._proc.is_alive()
