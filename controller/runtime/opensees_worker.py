@@ -4,9 +4,13 @@ openseespy holds the GIL for the whole of ``analyze`` (measured: a Python thread
 ``analyze(200)`` got 15 thousand loop turns in 0.22 s against 600 thousand while ``analyze`` was
 called step by step), so a thread would stall the loop for every step: the model runs in its own
 process, spawned (not forked: the controller has threads) before the bus opens. Per integration step
-one message each way over a pipe: the attach-DOF load out, the floors back. The child drops the
-loop's real-time placement (SCHED_OTHER, every CPU, or the CPU given) so it does not compete with
-the loop at its priority; it exits when the pipe closes (the controller ended, however it ended).
+one message each way over a pipe: the attach-DOF load out, the floors back. The child starts as an
+ordinary process; at the first result the loop asks for (on the loop's thread, after its real-time
+placement) it follows the loop: SCHED_FIFO one priority below it on the loop's CPU, so it computes in
+the loop's sleep and never delays a cycle. It exits when the pipe closes (the controller ended, however
+it ended). A model that needs most of the loop's idle time would push the CPU's SCHED_FIFO share
+towards the kernel's real-time throttling (950 ms/s): keep its step well inside ``(ready_substep − 1)``
+periods' idle time.
 """
 from __future__ import annotations
 
@@ -33,6 +37,20 @@ def _place_child(cpu: int | None) -> None:
         pass
 
 
+def _follow_parent(policy: int, priority: int, cpus: set[int]) -> None:
+    """Under a SCHED_FIFO loop: SCHED_FIFO one priority below it, on its CPUs. The loop preempts the
+    worker the moment it wakes, and the worker preempts every ordinary process in the loop's sleep
+    (without this, under a load of 14 the SCHED_OTHER worker was late for 842 of 6250 steps of the
+    120-DOF chain and the loop waited for it: 574 missed cycles)."""
+    if policy != getattr(os, "SCHED_FIFO", -1):
+        return
+    try:
+        os.sched_setaffinity(0, cpus)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
+    except (AttributeError, OSError, ValueError):
+        pass
+
+
 def _worker(conn: Any, script_path: str, acc: np.ndarray, dt_int_s: float, cpu: int | None) -> None:
     _place_child(cpu)
     try:
@@ -52,6 +70,9 @@ def _worker(conn: Any, script_path: str, acc: np.ndarray, dt_int_s: float, cpu: 
             return
         if msg is None:
             return
+        if isinstance(msg, tuple) and msg[0] == "place":
+            _follow_parent(*msg[1:])
+            continue
         try:
             if msg == "reset":
                 stepper.reset()
@@ -91,6 +112,7 @@ class ProcessStepper:
         self.pid = self._proc.pid
         self.steps = 0
         self._pending = 0
+        self._placed = False
 
     def _reply(self) -> Any:
         kind, value = self._conn.recv()
@@ -114,7 +136,20 @@ class ProcessStepper:
     def ready(self) -> bool:
         return self._conn.poll(0)
 
+    def _place(self) -> None:
+        """Tell the child how the loop is placed now (it runs on the loop's thread, after enter_realtime)."""
+        self._placed = True
+        try:
+            policy = os.sched_getscheduler(0)
+            priority = os.sched_getparam(0).sched_priority
+            cpus = os.sched_getaffinity(0)
+        except (AttributeError, OSError):
+            return
+        self._conn.send(("place", policy, priority, cpus))
+
     def result(self) -> np.ndarray:
+        if not self._placed:
+            self._place()
         out = self._reply()
         self._pending -= 1
         return out
