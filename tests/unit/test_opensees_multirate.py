@@ -15,7 +15,8 @@ ops = pytest.importorskip("openseespy.opensees", reason="the optional extra [ope
 
 from controller.substructure.opensees_engine import OpenSeesStepper, OpenSeesSubstructure  # noqa: E402
 
-VRTHS_SCRIPT = Path(__file__).resolve().parents[2] / "controller" / "config" / "scenarios" / "opensees" / "vrths_case1.py"
+VRTHS_SCRIPT = (Path(__file__).resolve().parents[2] / "controller" / "config" / "scenarios" / "opensees"
+                / "vrths_case1.py")
 SPECIMEN = vrths_benchmark_case(1).specimen
 
 
