@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Cost of one OpenSees integration step against the model's DOF count (issue 16, docs/benchmarks.md).
 
-A nonlinear shear chain of N storeys (Steel02 springs, 100 kg floors, 2 % mass-proportional
-damping) under a ground motion that makes it yield, stepped at 1 ms, with the two schemes a hybrid
+A nonlinear shear chain of N storeys (Steel02 springs, 100 kg floors, mass-proportional
+damping a0 = 0.5 1/s) under a ground motion that makes it yield, stepped at 1 ms, with the two schemes a hybrid
 test would use: explicit ``CentralDifference`` (``Linear`` algorithm, what engine "opensees" runs)
 and implicit ``Newmark`` average acceleration with ``Newton`` iterations (``NormDispIncr`` 1e-10).
 Per (N, scheme): the time of each ``analyze(1)`` call over ``--steps`` steps, p50 / p99, median of

@@ -309,6 +309,9 @@ def _opensees_source(hcfg: HybridConfig, motion: GroundMotion, dt_s: float, base
         else:
             sub = _multirate(hcfg, script, motion, dt_s, ops)
     except ConfigError as err:
+        if err.key == "integration_step_s":
+            raise ConfigError(f"{err.message} (integration step = hybrid.n_sub {hcfg.n_sub} x control "
+                              f"period {dt_s * 1e3:g} ms)", key="hybrid.n_sub") from None
         located = err.key and err.key.startswith("hybrid.")
         raise (err if located else err.located(key_prefix="hybrid.structure")) from None
     log.info("hybrid: OpenSees model %s, %s x %g, %d steps of %g ms (n_sub %d, CentralDifference, worker %s)",

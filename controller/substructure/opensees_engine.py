@@ -41,7 +41,7 @@ from controller.substructure.reference import ReferenceSolution
 from rths_common.errors import ConfigError
 
 __all__ = ["ModelScript", "AttachPoint", "OpenSeesStepper", "OpenSeesSubstructure", "opensees_reference",
-           "import_opensees", "OPENSEES_EXTRA_HINT"]
+           "central_difference_limit_s", "import_opensees", "OPENSEES_EXTRA_HINT"]
 
 OPENSEES_EXTRA_HINT = ("engine 'opensees' needs openseespy, the optional extra [opensees]: "
                        "pip install -e '.[opensees]' (its Linux wheel needs the system BLAS and LAPACK: "
@@ -147,6 +147,50 @@ def _build(ops: ModuleType, script: ModelScript, *, with_specimen: bool) -> tupl
     return attach, m_e, elements
 
 
+def _matrix(ops: ModuleType, script: ModelScript, mck: tuple[float, float, float], *,
+            with_specimen: bool) -> np.ndarray:
+    """``m·M + c·C + k·K`` of the model as OpenSees assembles it (``GimmeMCK``, a dense system), at rest."""
+    _build(ops, script, with_specimen=with_specimen)
+    ops.constraints("Plain")
+    ops.numberer("Plain")
+    ops.system("FullGeneral")
+    ops.algorithm("Linear")
+    ops.integrator("GimmeMCK", *mck)
+    ops.analysis("Transient")
+    ops.analyze(1, 0.0)
+    a = np.array(ops.printA("-ret"), dtype=float)
+    n = int(round(math.sqrt(a.size)))
+    return a.reshape(n, n)
+
+
+def central_difference_limit_s(ops: ModuleType, script: ModelScript) -> float:
+    """The largest stable central-difference step of the hybrid partition (``inf`` if it cannot be told).
+
+    As for the native engine the design matrices are the numerical mass ``M_N`` (the specimen's
+    inertia arrives as a measured force) and the complete initial stiffness ``K_N + K_E`` (build +
+    specimen). With damping the limit of each mode j is ``(2/ω_j)(√(1+ξ_j²) − ξ_j)``, ``ξ_j =
+    φ_jᵀ C_N φ_j / (2ω_j)`` (mass-normalised φ; exact for classical damping, the modal projection
+    otherwise); the smallest over the modes is returned. A model with a massless DOF (rotations of a
+    frame) is not checked here (``inf``): OpenSees itself refuses a singular ``M/Δt² + C/2Δt``.
+    """
+    import scipy.linalg
+
+    k = _matrix(ops, script, (0.0, 0.0, 1.0), with_specimen=script.specimen is not None)
+    m = _matrix(ops, script, (1.0, 0.0, 0.0), with_specimen=False)
+    c = _matrix(ops, script, (0.0, 1.0, 0.0), with_specimen=False)
+    ops.wipe()
+    if k.shape != m.shape or k.shape != c.shape:
+        return math.inf
+    try:
+        w2, phi = scipy.linalg.eigh(0.5 * (k + k.T), 0.5 * (m + m.T))
+    except np.linalg.LinAlgError:  # M not positive definite
+        return math.inf
+    w = np.sqrt(np.clip(w2, 0.0, None))
+    xi = np.einsum("ij,ik,kj->j", phi, c, phi) / np.where(w > 0, 2.0 * w, np.inf)
+    limits = np.where(w > 0, (2.0 / np.where(w > 0, w, 1.0)) * (np.sqrt(1.0 + xi ** 2) - xi), np.inf)
+    return float(np.min(limits))
+
+
 def _ground_pattern(ops: ModuleType, acc_m_per_s2: np.ndarray, dt_s: float, direction: int) -> None:
     ops.timeSeries("Path", _TS_GROUND, "-dt", dt_s, "-values", *acc_m_per_s2.tolist())
     ops.pattern("UniformExcitation", _PAT_GROUND, direction, "-accel", _TS_GROUND)
@@ -172,6 +216,12 @@ class OpenSeesStepper:
         self.script = script
         self.dt_int_s = float(dt_int_s)
         self.ground_acc_m_per_s2 = np.asarray(ground_acc_m_per_s2, float)
+        self.dt_limit_s = central_difference_limit_s(ops, script)
+        if not self.dt_int_s < self.dt_limit_s:
+            raise ConfigError(f"central difference is unstable for this model: expected integration step < "
+                              f"{self.dt_limit_s * 1e3:.4g} ms (the limit of M_N, K_N + K_E and the damping), got "
+                              f"{self.dt_int_s * 1e3:.4g} ms; use a smaller step or less stiffness-proportional "
+                              f"damping", key="integration_step_s")
         # m_e: what specimen() adds at the attach DOF (the ground inertia the numerical side carries)
         self.specimen_mass_kg = 0.0
         if script.specimen is not None:

@@ -162,3 +162,15 @@ def test_without_the_extra_the_error_names_it_and_exits_2(tmp_path):
     out = subprocess.run(program("rths") + ["run", str(p)], capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode == 2, out.stderr
     assert "error:" in out.stderr and "[opensees]" in out.stderr and "libblas3" in out.stderr
+
+
+def test_an_unstable_central_difference_step_is_refused_with_the_limit(motion):
+    """The vRTHS partition: the native engine's undamped limit 2/ω_max of (M_N, K_N + K_E) is 8.31 ms;
+    the 5 % modal damping of the top mode lowers it by (√(1+ξ²) − ξ) = 0.951 to 7.905 ms. 7 ms runs,
+    8 ms is refused, and the message names the limit."""
+    script = load_model_script(str(VRTHS_SCRIPT), None)
+    sub = OpenSeesSubstructure(script, motion, dt_ctrl_s=1e-3, n_sub=7, ops=ops)
+    assert sub.stepper.dt_limit_s == pytest.approx(8.312e-3 * (np.sqrt(1 + 0.05 ** 2) - 0.05), rel=1e-3)
+    with pytest.raises(ConfigError) as err:
+        OpenSeesSubstructure(script, motion, dt_ctrl_s=1e-3, n_sub=8, ops=ops)
+    assert "central difference is unstable" in str(err.value) and "7.905 ms" in str(err.value)

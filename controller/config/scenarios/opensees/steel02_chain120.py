@@ -6,11 +6,10 @@ ms at p99 on a loaded machine (docs/benchmarks.md), more than a 1 ms control per
 1000 kg (the specimen's 29.13 kg part of floor 1), storey stiffness 8e6 N/m at the ground to 2e6 N/m
 at the top, yield shears from 30 kN to 6 kN, 2 % hardening.
 
-Damping: 5 % of the first mode (0.16 Hz) on the mass plus 1e-3 s on the initial stiffness (3 % at
-10 Hz). Not Rayleigh on modes 1 and 2: with modes that low the stiffness term would damp the
-highest mode (28 Hz) at ξ ≈ 2, and central difference with stiffness-proportional damping is stable
-only below (2/ω)(√(1+ξ²) − ξ), 2.3 ms there (a 4 ms step diverged within 1 s); with 1e-3 s,
-ξ_max = 0.09 and the limit is 10.5 ms. The default rig's vRTHS specimen at floor 1.
+Damping: 5 % of the first mode (0.16 Hz) on the mass (``a0 M``; 1.9 % at the second mode, less
+above). Stiffness-proportional damping would also shrink central difference's stability limit to
+``(2/ω)(√(1+ξ²) − ξ)``; OpenSees' ``zeroLength`` elements take none unless built with ``-doRayleigh``
+(a first version passed 1e-3 s and OpenSees ignored it). The default rig's vRTHS specimen at floor 1.
 Contract: docs/opensees.md.
 """
 import math
@@ -28,7 +27,7 @@ GROUND = 0
 
 
 def _damping():
-    """(a0, a1): 5 % of mode 1 on the mass, 1e-3 s on the initial stiffness (see the module notes)."""
+    """a0: 5 % of mode 1 on the mass (see the module notes)."""
     k = np.zeros((N, N))
     for i, ks in enumerate(STOREY_K_N_PER_M):
         k[i, i] += ks
@@ -38,7 +37,7 @@ def _damping():
             k[i, i - 1] -= ks
     k[0, 0] += SPECIMEN_K_N_PER_M
     w1 = math.sqrt(scipy.linalg.eigh(k, np.eye(N) * FLOOR_MASS_KG, eigvals_only=True, subset_by_index=[0, 0])[0])
-    return 2 * ZETA * w1, 1.0e-3
+    return 2 * ZETA * w1
 
 
 def build(ops):
@@ -50,8 +49,7 @@ def build(ops):
         ops.uniaxialMaterial("Steel02", i, float(STOREY_FY_N[i - 1]), float(STOREY_K_N_PER_M[i - 1]), HARDENING,
                              18.0, 0.925, 0.15)
         ops.element("zeroLength", i, i - 1, i, "-mat", i, "-dir", 1)
-    a0, a1 = _damping()
-    ops.rayleigh(a0, 0.0, a1, 0.0)
+    ops.rayleigh(_damping(), 0.0, 0.0, 0.0)
     return {"node": 1, "dof": 1, "floors": [(1, 1), (2, 1), (3, 1), (N, 1)], "system": "BandGeneral"}
 
 

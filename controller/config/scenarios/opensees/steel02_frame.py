@@ -2,8 +2,10 @@
 
 Floors of 1000 kg (970.87 kg numerical + the 29.13 kg specimen at floor 1); storeys 1-3 are Steel02
 springs (bilinear with Menegotto-Pinto transitions: initial stiffness ``STOREY_K``, yield shear
-``STOREY_FY``, 2 % hardening); 5 % Rayleigh damping on the first two modes, proportional to mass and
-*initial* stiffness (a constant damping matrix, as an explicit scheme wants). Under 100 % El Centro
+``STOREY_FY``, 2 % hardening); mass-proportional damping ``a0 M`` (3.6 % at the first mode, 4.5 Hz,
+1.4 % at the second; ``a0`` is the mass term of 5 % Rayleigh damping on modes 1 and 2). Only the mass
+term: OpenSees' ``zeroLength`` elements take no stiffness-proportional Rayleigh damping unless built
+with ``-doRayleigh`` (a first version of this script passed one and OpenSees ignored it). Under 100 % El Centro
 the storeys yield: in the OpenSees reference (the complete structure) the peak storey drifts are
 6.0, 1.8 and 1.06 times the yield drifts, floor 1 peaks at 7.6 mm and the specimen at 8.9 kN, and
 the frame ends with a permanent set (0.1 / 0.46 / 0.52 mm). The specimen in parallel with storey 1
@@ -52,10 +54,9 @@ def build(ops):
     for i, (a, b) in enumerate(zip(below, FLOORS)):
         ops.uniaxialMaterial("Steel02", i + 1, STOREY_FY_N[i], STOREY_K_N_PER_M[i], HARDENING, 18.0, 0.925, 0.15)
         ops.element("zeroLength", i + 1, a, b, "-mat", i + 1, "-dir", 1)
-    # Rayleigh damping of the complete structure on its numerical part: C = a0 M + a1 K_init
-    # (the specimen's own dashpot is its 0.97 %); the nodes' and storeys' share only
-    a0, a1 = _rayleigh(np.eye(3) * FLOOR_MASS_KG, _initial_k(), ZETA)
-    ops.rayleigh(a0, 0.0, a1, 0.0)
+    # the mass term of 5 % Rayleigh damping on modes 1-2 of the complete structure (module notes)
+    a0, _ = _rayleigh(np.eye(3) * FLOOR_MASS_KG, _initial_k(), ZETA)
+    ops.rayleigh(a0, 0.0, 0.0, 0.0)
     return {"node": 1, "dof": 1, "floors": [(n, 1) for n in FLOORS], "system": "BandGeneral"}
 
 
