@@ -123,8 +123,9 @@ class ProcessStepper:
     def reset(self) -> None:
         """A fresh model; a step submitted and never taken (a reset mid-interval) is drained first, so
         its reply cannot be mistaken for the reset's."""
-        while self._pending:
-            self.result()
+        while self._pending:  # not result(): that would place the worker now, before the loop is placed
+            self._reply()
+            self._pending -= 1
         self._conn.send("reset")
         self._reply()
 
