@@ -1,0 +1,85 @@
+"""The robustness matrix of issue 13 item 3 (tools/robustness_matrix.py).
+
+The long form (``pytest --long``) runs the whole matrix, lags {8, 15, 25, 40 ms} x specimen stiffness
+{x1, x3} x target amplitude {2, 6, 15 mm} x El Centro + three seeded Kanai-Tajimi motions (192 cells,
+lockstep, the strong-motion window of each record) and holds the default OSI to the issue's criteria.
+The CI form checks the tool's verdicts on a hand-made table: a cell is "accurate" only under the
+J2/J1 limits, "best" only when no other compensated row is lower, and a fallback is a divergence.
+"""
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+TOOL = REPO / "tools" / "robustness_matrix.py"
+FIELDS = ("lag_ms", "kp_v_per_v", "stiffness_x", "amplitude_mm", "record", "compensator", "final_state",
+          "J1_ms", "J2_pct", "J2_noise_floor_pct", "fallbacks", "sweep_lag_ms", "osi_lag_s", "run_dir")
+
+
+def _write(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in FIELDS})
+
+
+def _row(cell: int, comp: str, j2: float, j1: float = 0.0, floor: float = 0.2, state: str = "DONE",
+         fallbacks: float = 0.0) -> dict:
+    return {"lag_ms": 15, "stiffness_x": 1, "amplitude_mm": cell, "record": "elcentro", "compensator": comp,
+            "final_state": state, "J1_ms": j1, "J2_pct": j2, "J2_noise_floor_pct": floor, "fallbacks": fallbacks,
+            "sweep_lag_ms": 14.5}
+
+
+def test_the_matrix_verdicts_follow_the_criteria(tmp_path):
+    rows = [
+        _row(1, "none", 18.0), _row(1, "osi", 0.60), _row(1, "ats", 0.70),            # accurate and best
+        _row(2, "none", 18.0), _row(2, "osi", 0.60), _row(2, "ats", 0.59),            # accurate, not best
+        _row(3, "osi", 1.05), _row(3, "ats", 2.0),                                    # J2 above 1 % (floor 0.2)
+        _row(4, "osi", 1.05, floor=0.7), _row(4, "ats", 2.0),                         # floor + 0.5 pp allows it
+        _row(5, "osi", 0.5, j1=0.6), _row(5, "ats", 2.0),                             # |J1| above 0.5 ms
+        _row(6, "osi", 0.5, fallbacks=1), _row(6, "ats", 2.0),                        # fell back: diverged
+        _row(7, "osi", 0.5), _row(7, "ats", 0.1, state="ABORTED"),                    # an aborted row never wins
+    ]
+    _write(tmp_path / "matrix.csv", rows)
+    proc = subprocess.run([sys.executable, str(TOOL), "--out", str(tmp_path), "--table-only"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    table = {int(line.split("|")[3]): [c.strip() for c in line.split("|")[1:-1]]
+             for line in (tmp_path / "matrix.md").read_text().splitlines()
+             if line.startswith("| 15 ")}
+    verdict = {amp: (cols[-2], cols[-1]) for amp, cols in table.items()}
+    assert verdict == {1: ("yes", "yes"), 2: ("yes", "**no**"), 3: ("**no**", "yes"), 4: ("yes", "yes"),
+                       5: ("**no**", "yes"), 6: ("**no**", "**no**"), 7: ("yes", "yes")}
+    text = (tmp_path / "matrix.md").read_text()
+    assert text.startswith("7 cells: default OSI accurate") and "best of the compensated rows in 5 (71 %)" in text
+    assert "diverged or fell back in 1" in text
+    assert "15 ms x1 2 mm elcentro (0.600 vs ats 0.590 %)" in text  # the losing cells are named
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(4 * 3600)
+def test_default_osi_over_the_robustness_matrix(tmp_path, request):
+    """192 cells x (osi, ats, model_based), lockstep: default OSI never diverges, meets J2 <= 1 % and
+    |J1| <= 0.5 ms (J2 <= floor + 0.5 pp where the floor is above 0.5 %) in every cell, and is the best
+    compensator in at least 90 % of the cells. About 1-2 h on the shared 2-core machine."""
+    if not request.config.getoption("--long"):
+        pytest.skip("the robustness matrix (192 cells, 1-2 h) runs with --long")
+    proc = subprocess.run([sys.executable, str(TOOL), "--out", str(tmp_path), "--jobs", "1"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("robustness_matrix", TOOL)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    verdicts = tool.cell_verdicts(tool.read_csv(tmp_path / "matrix.csv"))
+    assert len(verdicts) == 192
+    assert [v for v in verdicts if v["diverged"]] == []
+    assert [v for v in verdicts if not v["accurate"]] == []
+    assert sum(v["best"] for v in verdicts) >= 0.9 * len(verdicts)
