@@ -15,7 +15,8 @@ the whole controller: loop, DBC codec with E2E, safety layer), run by ``rths com
   strong-motion window (first ``--window-s`` seconds, default 10 s: El Centro's strongest pulses are
   at 1.5-6 s and the 2 Hz response peaks inside it; the synthetic envelope builds up over 1.5 s, is
   strong to 7 s and decays after) and tapered 1 s at both ends. The full records are 31 s and 12 s;
-  the window keeps 192 cells x 3 compensators at about 1 h on the shared 2-core machine.
+  the window keeps the 96 cells (4 x 2 x 3 x 4) x 3 compensators under an hour on the shared
+  2-core machine.
 
 One identification sweep per (lag, stiffness) rig (``rths sweep``, 40 s log chirp 0.2-20 Hz, 2 mm)
 tunes every cell on that rig exactly as ``rths compare`` does for its scenarios (the anchors get

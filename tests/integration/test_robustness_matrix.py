@@ -1,7 +1,7 @@
 """The robustness matrix of issue 13 item 3 (tools/robustness_matrix.py).
 
 The long form (``pytest --long``) runs the whole matrix, lags {8, 15, 25, 40 ms} x specimen stiffness
-{x1, x3} x target amplitude {2, 6, 15 mm} x El Centro + three seeded Kanai-Tajimi motions (192 cells,
+{x1, x3} x target amplitude {2, 6, 15 mm} x El Centro + three seeded Kanai-Tajimi motions (96 cells,
 lockstep, the strong-motion window of each record) and holds the default OSI to the issue's criteria.
 The CI form checks the tool's verdicts on a hand-made table: a cell is "accurate" only under the
 J2/J1 limits, "best" only when no other compensated row is lower, and a fallback is a divergence.
@@ -65,11 +65,11 @@ def test_the_matrix_verdicts_follow_the_criteria(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(4 * 3600)
 def test_default_osi_over_the_robustness_matrix(tmp_path, request):
-    """192 cells x (osi, ats, model_based), lockstep: default OSI never diverges, meets J2 <= 1 % and
+    """96 cells x (osi, ats, model_based), lockstep: default OSI never diverges, meets J2 <= 1 % and
     |J1| <= 0.5 ms (J2 <= floor + 0.5 pp where the floor is above 0.5 %) in every cell, and is the best
     compensator in at least 90 % of the cells. About 1-2 h on the shared 2-core machine."""
     if not request.config.getoption("--long"):
-        pytest.skip("the robustness matrix (192 cells, 1-2 h) runs with --long")
+        pytest.skip("the robustness matrix (96 cells, about 1 h) runs with --long")
     proc = subprocess.run([sys.executable, str(TOOL), "--out", str(tmp_path), "--jobs", "1"],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -79,7 +79,7 @@ def test_default_osi_over_the_robustness_matrix(tmp_path, request):
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     verdicts = tool.cell_verdicts(tool.read_csv(tmp_path / "matrix.csv"))
-    assert len(verdicts) == 192
+    assert len(verdicts) == 96
     assert [v for v in verdicts if v["diverged"]] == []
     assert [v for v in verdicts if not v["accurate"]] == []
     assert sum(v["best"] for v in verdicts) >= 0.9 * len(verdicts)
