@@ -58,7 +58,26 @@ FIXED_LAG_MS = 1.5
 BASE_STIFFNESS_N_PER_M = 1.19e6
 KT_PARAMS = dict(duration_s=12.0, rise_s=1.5, strong_end_s=7.0, decay_per_s=0.4, pga_g=0.3)
 FIELDS = ("lag_ms", "kp_v_per_v", "stiffness_x", "amplitude_mm", "record", "compensator", "final_state",
-          "J1_ms", "J2_pct", "J2_noise_floor_pct", "fallbacks", "sweep_lag_ms", "osi_lag_s", "run_dir")
+          "J1_ms", "J2_pct", "J2_noise_floor_pct", "fallbacks", "sweep_lag_ms", "osi_lag_s", "run_dir",
+          "J2_after_startup_pct")
+#: J2 is also reported from this RUNNING time on: OSI starts from theta = 0 and a short record weighs its
+#: start-up heavily (docs/benchmarks.md "Registered OSI defaults")
+STARTUP_S = 4.0
+
+
+def j2_after_startup_pct(run_dir: str | None, t0_s: float = STARTUP_S) -> float:
+    """J2 over the RUNNING part from t0_s on (NaN without a readable run folder)."""
+    if not run_dir or not Path(run_dir).exists():
+        return math.nan
+    import numpy as np
+
+    from controller.commands.compare import window_j2_pct
+    from controller.runtime.safety import RUNNING, STATE_CODE
+    from controller.runtime.telemetry import read_telemetry
+
+    tel = read_telemetry(Path(run_dir))
+    run = tel[tel["state"] == STATE_CODE[RUNNING]]
+    return window_j2_pct(run["target_m"], run["measured_m"], np.arange(len(run)) * 1e-3, t0_s, math.inf)
 
 
 def kp_for_lag(lag_ms: float) -> float:
@@ -167,7 +186,8 @@ def run_cell(cell: tuple, out_s: str, ident: dict, args_d: dict) -> list[dict]:
                      "final_state": run.get("final_state"), "J1_ms": run.get("J1_ms"), "J2_pct": run.get("J2_pct"),
                      "J2_noise_floor_pct": run.get("J2_noise_floor_pct"), "fallbacks": run.get("fallbacks"),
                      "sweep_lag_ms": round(float(identified["delay_s_at_target"]) * 1e3, 3),
-                     "osi_lag_s": identified["max_delay_s_at_target"], "run_dir": run.get("run_dir")})
+                     "osi_lag_s": identified["max_delay_s_at_target"], "run_dir": run.get("run_dir"),
+                     "J2_after_startup_pct": j2_after_startup_pct(run.get("run_dir"))})
     del np
     return rows
 
@@ -196,6 +216,9 @@ def cell_verdicts(rows: list[dict], osi_label: str = "osi") -> list[dict]:
         others = {n: v for n, v in others.items() if math.isfinite(v)
                   and rs[n]["final_state"] == "DONE"}
         best_other = min(others, key=others.get) if others else None
+        late = {n: _late(r) for n, r in rs.items() if n != "none" and r["final_state"] == "DONE"}
+        late = {n: v for n, v in late.items() if math.isfinite(v)}
+        late_others = {n: v for n, v in late.items() if n != osi_label}
         diverged = osi["final_state"] != "DONE" or (_f(osi["fallbacks"]) or 0) > 0 or not math.isfinite(j2)
         out.append({"lag_ms": key[0], "stiffness_x": key[1], "amplitude_mm": key[2], "record": key[3],
                     "sweep_lag_ms": _f(osi["sweep_lag_ms"]), "floor_pct": floor, "osi_J2_pct": j2,
@@ -204,8 +227,17 @@ def cell_verdicts(rows: list[dict], osi_label: str = "osi") -> list[dict]:
                     "best_other": best_other, "best_other_J2_pct": others.get(best_other, math.nan),
                     "accurate": (not diverged) and j2 <= j2_limit_pct(floor) and abs(_f(osi["J1_ms"])) <= 0.5,
                     "diverged": diverged,
-                    "best": (not diverged) and (best_other is None or j2 <= others[best_other])})
+                    "best": (not diverged) and (best_other is None or j2 <= others[best_other]),
+                    "osi_late_J2_pct": late.get(osi_label, math.nan),
+                    "best_other_late_J2_pct": min(late_others.values()) if late_others else math.nan,
+                    "best_late": (not diverged) and osi_label in late
+                    and all(late[osi_label] <= v for v in late_others.values())})
     return out
+
+
+def _late(row: dict) -> float:
+    v = _f(row.get("J2_after_startup_pct"))
+    return v if math.isfinite(v) else j2_after_startup_pct(row.get("run_dir"))
 
 
 def _f(v) -> float:
@@ -220,16 +252,20 @@ def markdown(verdicts: list[dict], wall_s: float | None = None) -> str:
     acc = sum(v["accurate"] for v in verdicts)
     best = sum(v["best"] for v in verdicts)
     div = sum(v["diverged"] for v in verdicts)
+    late = sum(v["best_late"] for v in verdicts)
     lines = [f"{n} cells: default OSI accurate (J2 <= max(1 %, floor + 0.5 pp), |J1| <= 0.5 ms) in {acc}, "
              f"best of the compensated rows in {best} ({100.0 * best / max(n, 1):.0f} %), diverged or fell back "
-             f"in {div}." + (f" Wall time {wall_s / 60:.0f} min." if wall_s else ""), "",
+             f"in {div}; best after the start-up (J2 from {STARTUP_S:g} s) in {late}."
+             + (f" Wall time {wall_s / 60:.0f} min." if wall_s else ""), "",
              "| lag ms (sweep) | k | amp mm | record | floor % | osi J2 % | osi J1 ms | best other (J2 %) | none J2 % "
-             "| accurate | best |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"| accurate | best | from {STARTUP_S:g} s: osi / best other J2 % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for v in verdicts:
         lines.append(f"| {v['lag_ms']:g} ({v['sweep_lag_ms']:.1f}) | x{v['stiffness_x']:g} | {v['amplitude_mm']:g} | "
                      f"{v['record']} | {v['floor_pct']:.2f} | {v['osi_J2_pct']:.2f} | {v['osi_J1_ms']:+.2f} | "
                      f"{v['best_other']} ({v['best_other_J2_pct']:.2f}) | {v['none_J2_pct']:.1f} | "
-                     f"{'yes' if v['accurate'] else '**no**'} | {'yes' if v['best'] else '**no**'} |")
+                     f"{'yes' if v['accurate'] else '**no**'} | {'yes' if v['best'] else '**no**'} | "
+                     f"{v['osi_late_J2_pct']:.2f} / {v['best_other_late_J2_pct']:.2f} |")
     losing = [v for v in verdicts if not v["best"]]
     if losing:
         lines += ["", "Cells where the default OSI is not the best: " + "; ".join(

@@ -18,7 +18,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 TOOL = REPO / "tools" / "robustness_matrix.py"
 FIELDS = ("lag_ms", "kp_v_per_v", "stiffness_x", "amplitude_mm", "record", "compensator", "final_state",
-          "J1_ms", "J2_pct", "J2_noise_floor_pct", "fallbacks", "sweep_lag_ms", "osi_lag_s", "run_dir")
+          "J1_ms", "J2_pct", "J2_noise_floor_pct", "fallbacks", "sweep_lag_ms", "osi_lag_s", "run_dir",
+          "J2_after_startup_pct")
 
 
 def _write(path: Path, rows: list[dict]) -> None:
@@ -30,16 +31,17 @@ def _write(path: Path, rows: list[dict]) -> None:
 
 
 def _row(cell: int, comp: str, j2: float, j1: float = 0.0, floor: float = 0.2, state: str = "DONE",
-         fallbacks: float = 0.0) -> dict:
+         fallbacks: float = 0.0, late: float | None = None) -> dict:
     return {"lag_ms": 15, "stiffness_x": 1, "amplitude_mm": cell, "record": "elcentro", "compensator": comp,
             "final_state": state, "J1_ms": j1, "J2_pct": j2, "J2_noise_floor_pct": floor, "fallbacks": fallbacks,
-            "sweep_lag_ms": 14.5}
+            "sweep_lag_ms": 14.5, "J2_after_startup_pct": j2 if late is None else late}
 
 
 def test_the_matrix_verdicts_follow_the_criteria(tmp_path):
     rows = [
         _row(1, "none", 18.0), _row(1, "osi", 0.60), _row(1, "ats", 0.70),            # accurate and best
-        _row(2, "none", 18.0), _row(2, "osi", 0.60), _row(2, "ats", 0.59),            # accurate, not best
+        _row(2, "none", 18.0), _row(2, "osi", 0.60, late=0.40), _row(2, "ats", 0.59, late=0.45),  # not best,
+        #                                                                  but best after the start-up
         _row(3, "osi", 1.05), _row(3, "ats", 2.0),                                    # J2 above 1 % (floor 0.2)
         _row(4, "osi", 1.05, floor=0.7), _row(4, "ats", 2.0),                         # floor + 0.5 pp allows it
         _row(5, "osi", 0.5, j1=0.6), _row(5, "ats", 2.0),                             # |J1| above 0.5 ms
@@ -53,12 +55,13 @@ def test_the_matrix_verdicts_follow_the_criteria(tmp_path):
     table = {int(line.split("|")[3]): [c.strip() for c in line.split("|")[1:-1]]
              for line in (tmp_path / "matrix.md").read_text().splitlines()
              if line.startswith("| 15 ")}
-    verdict = {amp: (cols[-2], cols[-1]) for amp, cols in table.items()}
+    verdict = {amp: (cols[9], cols[10]) for amp, cols in table.items()}
     assert verdict == {1: ("yes", "yes"), 2: ("yes", "**no**"), 3: ("**no**", "yes"), 4: ("yes", "yes"),
                        5: ("**no**", "yes"), 6: ("**no**", "**no**"), 7: ("yes", "yes")}
+    assert table[2][11] == "0.40 / 0.45"
     text = (tmp_path / "matrix.md").read_text()
     assert text.startswith("7 cells: default OSI accurate") and "best of the compensated rows in 5 (71 %)" in text
-    assert "diverged or fell back in 1" in text
+    assert "diverged or fell back in 1; best after the start-up (J2 from 4 s) in 6." in text  # all but 6
     assert "15 ms x1 2 mm elcentro (0.600 vs ats 0.590 %)" in text  # the losing cells are named
 
 
