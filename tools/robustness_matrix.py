@@ -219,8 +219,13 @@ def cell_verdicts(rows: list[dict], osi_label: str = "osi") -> list[dict]:
         late = {n: _late(r) for n, r in rs.items() if n != "none" and r["final_state"] == "DONE"}
         late = {n: v for n, v in late.items() if math.isfinite(v)}
         late_others = {n: v for n, v in late.items() if n != osi_label}
-        diverged = osi["final_state"] != "DONE" or (_f(osi["fallbacks"]) or 0) > 0 or not math.isfinite(j2)
+        # every compensator stopped by the safety layer: the cell asks more than the rig can give (x3 stiffness
+        # at 15 mm is 54 kN of spring force against the actuator's 41 kN and the 30 kN limit); not counted
+        beyond = all(r["final_state"] != "DONE" for r in rs.values())
+        diverged = (not beyond and osi["final_state"] != "DONE") or (_f(osi["fallbacks"]) or 0) > 0 \
+            or not math.isfinite(j2)
         out.append({"lag_ms": key[0], "stiffness_x": key[1], "amplitude_mm": key[2], "record": key[3],
+                    "beyond_rig": beyond, "state": osi["final_state"],
                     "sweep_lag_ms": _f(osi["sweep_lag_ms"]), "floor_pct": floor, "osi_J2_pct": j2,
                     "osi_J1_ms": _f(osi["J1_ms"]),
                     "none_J2_pct": _f(rs["none"]["J2_pct"]) if "none" in rs else math.nan,
@@ -248,25 +253,33 @@ def _f(v) -> float:
 
 
 def markdown(verdicts: list[dict], wall_s: float | None = None) -> str:
-    n = len(verdicts)
-    acc = sum(v["accurate"] for v in verdicts)
-    best = sum(v["best"] for v in verdicts)
-    div = sum(v["diverged"] for v in verdicts)
-    late = sum(v["best_late"] for v in verdicts)
-    lines = [f"{n} cells: default OSI accurate (J2 <= max(1 %, floor + 0.5 pp), |J1| <= 0.5 ms) in {acc}, "
-             f"best of the compensated rows in {best} ({100.0 * best / max(n, 1):.0f} %), diverged or fell back "
-             f"in {div}; best after the start-up (J2 from {STARTUP_S:g} s) in {late}."
+    beyond = [v for v in verdicts if v["beyond_rig"]]
+    counted = [v for v in verdicts if not v["beyond_rig"]]
+    n = len(counted)
+    acc = sum(v["accurate"] for v in counted)
+    best = sum(v["best"] for v in counted)
+    div = sum(v["diverged"] for v in counted)
+    late = sum(v["best_late"] for v in counted)
+    lines = [f"{len(verdicts)} cells, {len(beyond)} beyond the rig (every compensator stopped by the safety "
+             f"layer; not counted). Of the other {n}: default OSI accurate (J2 <= max(1 %, floor + 0.5 pp), "
+             f"|J1| <= 0.5 ms) in {acc}, best of the compensated rows in {best} ({100.0 * best / max(n, 1):.0f} %), "
+             f"diverged or fell back in {div}; best after the start-up (J2 from {STARTUP_S:g} s) in {late}."
              + (f" Wall time {wall_s / 60:.0f} min." if wall_s else ""), "",
-             "| lag ms (sweep) | k | amp mm | record | floor % | osi J2 % | osi J1 ms | best other (J2 %) | none J2 % "
-             f"| accurate | best | from {STARTUP_S:g} s: osi / best other J2 % |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| lag ms (sweep) | k | amp mm | record | state | floor % | osi J2 % | osi J1 ms | best other (J2 %) "
+             f"| none J2 % | accurate | best | from {STARTUP_S:g} s: osi / best other J2 % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def yes(flag: bool, v: dict) -> str:
+        return "n/a" if v["beyond_rig"] else ("yes" if flag else "**no**")
+
     for v in verdicts:
-        lines.append(f"| {v['lag_ms']:g} ({v['sweep_lag_ms']:.1f}) | x{v['stiffness_x']:g} | {v['amplitude_mm']:g} | "
-                     f"{v['record']} | {v['floor_pct']:.2f} | {v['osi_J2_pct']:.2f} | {v['osi_J1_ms']:+.2f} | "
-                     f"{v['best_other']} ({v['best_other_J2_pct']:.2f}) | {v['none_J2_pct']:.1f} | "
-                     f"{'yes' if v['accurate'] else '**no**'} | {'yes' if v['best'] else '**no**'} | "
-                     f"{v['osi_late_J2_pct']:.2f} / {v['best_other_late_J2_pct']:.2f} |")
-    losing = [v for v in verdicts if not v["best"]]
+        state = "beyond the rig" if v["beyond_rig"] else v["state"]
+        lines.append(f"| {v['lag_ms']:g} ({v['sweep_lag_ms']:.1f}) | x{v['stiffness_x']:g} | {v['amplitude_mm']:g} "
+                     f"| {v['record']} | {state} | {v['floor_pct']:.2f} | {v['osi_J2_pct']:.2f} "
+                     f"| {v['osi_J1_ms']:+.2f} | {v['best_other']} ({v['best_other_J2_pct']:.2f}) "
+                     f"| {v['none_J2_pct']:.1f} | {yes(v['accurate'], v)} | {yes(v['best'], v)} "
+                     f"| {v['osi_late_J2_pct']:.2f} / {v['best_other_late_J2_pct']:.2f} |")
+    losing = [v for v in counted if not v["best"]]
     if losing:
         lines += ["", "Cells where the default OSI is not the best: " + "; ".join(
             f"lag {v['lag_ms']:g} ms x{v['stiffness_x']:g} {v['amplitude_mm']:g} mm {v['record']} "

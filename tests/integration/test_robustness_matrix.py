@@ -46,7 +46,9 @@ def test_the_matrix_verdicts_follow_the_criteria(tmp_path):
         _row(4, "osi", 1.05, floor=0.7), _row(4, "ats", 2.0),                         # floor + 0.5 pp allows it
         _row(5, "osi", 0.5, j1=0.6), _row(5, "ats", 2.0),                             # |J1| above 0.5 ms
         _row(6, "osi", 0.5, fallbacks=1), _row(6, "ats", 2.0),                        # fell back: diverged
-        _row(7, "osi", 0.5), _row(7, "ats", 0.1, state="ABORTED"),                    # an aborted row never wins
+        _row(7, "osi", 0.5), _row(7, "ats", 0.1, state="ABORT"),                      # an aborted row never wins
+        _row(8, "osi", 3.0, state="ABORT"), _row(8, "ats", 2.0, state="ABORT"),       # beyond the rig: all stop
+        _row(9, "osi", 0.5, state="ABORT"), _row(9, "ats", 0.6),                      # only OSI stopped: diverged
     ]
     _write(tmp_path / "matrix.csv", rows)
     proc = subprocess.run([sys.executable, str(TOOL), "--out", str(tmp_path), "--table-only"],
@@ -55,13 +57,16 @@ def test_the_matrix_verdicts_follow_the_criteria(tmp_path):
     table = {int(line.split("|")[3]): [c.strip() for c in line.split("|")[1:-1]]
              for line in (tmp_path / "matrix.md").read_text().splitlines()
              if line.startswith("| 15 ")}
-    verdict = {amp: (cols[9], cols[10]) for amp, cols in table.items()}
+    verdict = {amp: (cols[10], cols[11]) for amp, cols in table.items()}
     assert verdict == {1: ("yes", "yes"), 2: ("yes", "**no**"), 3: ("**no**", "yes"), 4: ("yes", "yes"),
-                       5: ("**no**", "yes"), 6: ("**no**", "**no**"), 7: ("yes", "yes")}
-    assert table[2][11] == "0.40 / 0.45"
+                       5: ("**no**", "yes"), 6: ("**no**", "**no**"), 7: ("yes", "yes"), 8: ("n/a", "n/a"),
+                       9: ("**no**", "**no**")}
+    assert table[2][12] == "0.40 / 0.45" and table[8][4] == "beyond the rig" and table[9][4] == "ABORT"
     text = (tmp_path / "matrix.md").read_text()
-    assert text.startswith("7 cells: default OSI accurate") and "best of the compensated rows in 5 (71 %)" in text
-    assert "diverged or fell back in 1; best after the start-up (J2 from 4 s) in 6." in text  # all but 6
+    assert text.startswith("9 cells, 1 beyond the rig (every compensator stopped by the safety layer; not counted). "
+                           "Of the other 8: default OSI accurate")
+    assert "best of the compensated rows in 5 (62 %)" in text
+    assert "diverged or fell back in 2; best after the start-up (J2 from 4 s) in 6." in text  # all but 6 and 9
     assert "15 ms x1 2 mm elcentro (0.600 vs ats 0.590 %)" in text  # the losing cells are named
 
 
@@ -89,6 +94,9 @@ def matrix_verdicts(request, tmp_path_factory):
 def test_default_osi_never_diverges_over_the_matrix(matrix_verdicts):
     """96 cells x (osi, ats, model_based), lockstep: the default OSI ends every cell DONE without a fallback."""
     assert [v for v in matrix_verdicts if v["diverged"]] == []
+    # the cells where every compensator is stopped are those asking more force than the rig has: x3 stiffness
+    # (3.57e6 N/m) at 15 mm is 54 kN of spring force against A (p_s - p_r) = 41.4 kN and the 30 kN limit
+    assert {(v["stiffness_x"], v["amplitude_mm"]) for v in matrix_verdicts if v["beyond_rig"]} <= {(3.0, 15.0)}
 
 
 @pytest.mark.slow
@@ -96,7 +104,7 @@ def test_default_osi_never_diverges_over_the_matrix(matrix_verdicts):
 def test_default_osi_is_accurate_over_the_matrix(matrix_verdicts):
     """J2 <= 1 % and |J1| <= 0.5 ms, J2 <= floor + 0.5 pp where the floor is above 0.5 % (DESIGN §9)."""
     assert [(v["lag_ms"], v["stiffness_x"], v["amplitude_mm"], v["record"], v["osi_J2_pct"], v["osi_J1_ms"])
-            for v in matrix_verdicts if not v["accurate"]] == []
+            for v in matrix_verdicts if not v["accurate"] and not v["beyond_rig"]] == []
 
 
 @pytest.mark.slow
@@ -104,4 +112,5 @@ def test_default_osi_is_accurate_over_the_matrix(matrix_verdicts):
 @pytest.mark.xfail(strict=True, reason="not met: measured 2026-12-18 (docs/benchmarks.md 'Robustness matrix'); "
                                        "the default OSI loses its start-up from theta = 0 to ATS")
 def test_default_osi_is_the_best_in_90_percent_of_the_cells(matrix_verdicts):
-    assert sum(v["best"] for v in matrix_verdicts) >= 0.9 * len(matrix_verdicts)
+    counted = [v for v in matrix_verdicts if not v["beyond_rig"]]
+    assert sum(v["best"] for v in counted) >= 0.9 * len(counted)
