@@ -163,11 +163,18 @@ class OnlineSystemIdentification(Compensator):
         self._gated = 0.0
 
     def _restart_identification(self) -> None:
-        """θ = 0 and P(0): p0 on the velocity group, p0·p0_ar_ratio on the −Δu and e groups."""
+        """θ = θ(0) and P(0): p0 on the velocity group, p0·p0_ar_ratio on the −Δu and e groups.
+
+        θ(0) = 0 (the seed), or with ``initial_lead`` b_i = D/(K·n_u) on every velocity regressor: the
+        scaled regressor is v·K·dt/A, so Δu(0) = D·dt·(mean of the n_u velocities in φ), the lead a lag
+        of D sub-steps asks for.
+        """
         self._restarts = getattr(self, "_restarts", 0) + 1  # θ and P changed without an update
-        self._theta_prev[:] = 0.0
         self._theta[:] = 0.0
-        self._theta_blend[:] = 0.0
+        if self.params.initial_lead:
+            self._theta[:, 1] = self._D / (self._K * self._nu)
+        self._theta_prev[:] = self._theta
+        self._theta_blend[:] = self._theta
         self._dtheta[:] = 0.0
         self._P[:] = 0.0
         diag = self._P.reshape(-1)[:: self._npar + 1].reshape(self._nu, 3)

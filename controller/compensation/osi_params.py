@@ -32,6 +32,11 @@ class OsiParams:
                               "target is y = delta_u(n-D) + e(n), paired with phi(n-D). Seed Eq. 3's rule, "
                               "D*dt >= the actuator lag, applies to D; id_delay = k_lag is the seed's "
                               "reading (the target waits K sub-steps; docs/osi.md)")
+    initial_lead: bool = param(False, doc="start from the lead the lag asks for instead of the seed's "
+                                          "theta(0) = 0: b_i(0) = D/(K*n_u) on every velocity regressor, i.e. "
+                                          "delta_u = D*dt*(mean velocity of the regressor), as ATS starts from "
+                                          "a1 = its delay; also where identification restarts after a fallback "
+                                          "(docs/benchmarks.md 'Why the default loses on the demo test')")
     n_u: int = param(6, ge=1, le=20, doc="model order n_u: 3*n_u parameters (seed Eqs. 6-7)")
     forgetting_factor: float = param(0.98, gt=0.0, le=1.0,
                                      doc="RLS forgetting factor lambda per update (seed: 0.96-0.99); "

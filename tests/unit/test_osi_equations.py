@@ -245,3 +245,20 @@ def test_the_velocity_low_pass_is_the_butterworth_of_its_parameter(cutoff_hz):
     got = np.array([comp._vfilt.step(float(v)) for v in x])
     want = signal.sosfilt(signal.butter(2, cutoff_hz, fs=1.0 / DT_S, output="sos"), x)
     assert np.max(np.abs(got - want)) <= 1e-12
+
+
+@pytest.mark.parametrize("K, D", [(2, 15), (16, 16), (1, 27)])
+def test_initial_lead_starts_as_the_lead_of_the_identification_delay(K, D):
+    # a ramp at 10 mm/s with the amplitude gate closed (no update ever): with initial_lead the command
+    # leads the target by D*dt*v once the regressor holds n_u velocities; with the seed's theta(0) = 0
+    # the command is the target
+    v = 0.01
+    target = v * np.arange(200) * DT_S
+    for lead in (True, False):
+        comp = create("osi", DT_S, {"k_lag": K, "id_delay": D, "initial_lead": lead, "gate_disp_m": 1.0})
+        du = np.array([comp.step(float(x), float(x)) - float(x) for x in target])
+        assert comp.diagnostics()["updates"] == 0.0
+        settled = du[6 * K + 2:]
+        expected = D * DT_S * v if lead else 0.0
+        assert np.allclose(settled, expected, rtol=1e-9, atol=1e-15), (lead, settled[:3])
+        assert comp.diagnostics()["est_delay_s"] == pytest.approx(D * DT_S if lead else 0.0, rel=1e-12)
