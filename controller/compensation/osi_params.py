@@ -32,7 +32,7 @@ class OsiParams:
                               "target is y = delta_u(n-D) + e(n), paired with phi(n-D). Seed Eq. 3's rule, "
                               "D*dt >= the actuator lag, applies to D; id_delay = k_lag is the seed's "
                               "reading (the target waits K sub-steps; docs/osi.md)")
-    initial_lead: bool = param(False, doc="start from the lead the lag asks for instead of the seed's "
+    initial_lead: bool = param(True, doc="start from the lead the lag asks for instead of the seed's "
                                           "theta(0) = 0: b_i(0) = D/(K*n_u) on every velocity regressor, i.e. "
                                           "delta_u = D*dt*(mean velocity of the regressor), as ATS starts from "
                                           "a1 = its delay; also where identification restarts after a fallback "

@@ -160,9 +160,11 @@ def test_diagnostics_report_the_current_estimate_through_fallbacks_and_restarts(
             stale += 1
     assert comp.diagnostics()["fallbacks"] == 4.0
     assert stale == 0
-    # it ends off, at the initial state: θ = 0, trace P(0) = p0·n_u·(1 + 2·p0_ar_ratio)
+    # it ends off, at the initial state: θ(0) (the lead of D: b_i = D/(K n_u), |θ(0)| = D/(K √n_u)),
+    # trace P(0) = p0·n_u·(1 + 2·p0_ar_ratio)
     p = comp.params
-    assert comp.diagnostics()["theta_norm"] == 0.0
+    assert p.initial_lead
+    assert comp.diagnostics()["theta_norm"] == pytest.approx(15 / (2 * math.sqrt(p.n_u)), rel=1e-12)
     assert comp.diagnostics()["cov_trace"] == pytest.approx(p.p0 * p.n_u * (1 + 2 * p.p0_ar_ratio), rel=1e-12)
 
 

@@ -84,7 +84,8 @@ def test_the_equations_of_docs_osi_md_are_what_runs(targets, normalize, du_max_m
 
     params = dict(k_lag=2, id_delay=10, n_u=3, forgetting_factor=0.98, p0=1e4, p0_ar_ratio=1e-6,
                   normalize=normalize, norm_floor_m=1e-4, trace_max=20.0, gate_vel_m_per_s=0.0,
-                  gate_disp_m=0.0, du_vel_factor=1e6, du_max_m=du_max_m, health_ratio=1e6, theta_max=1e300)
+                  gate_disp_m=0.0, du_vel_factor=1e6, du_max_m=du_max_m, health_ratio=1e6, theta_max=1e300,
+                  initial_lead=False)  # the seed's theta(0) = 0, as the reference (the lead start: its own test)
     comp = create("osi", DT_S, params)
     got = np.zeros(n)
     for k in range(n):
