@@ -99,17 +99,17 @@ def test_only_the_cells_beyond_the_rig_stop_every_compensator(matrix_verdicts):
 
 @pytest.mark.slow
 @pytest.mark.timeout(4 * 3600)
-@pytest.mark.xfail(strict=True, reason="not met, measured 2026-12-18 (docs/benchmarks.md 'Robustness matrix'): "
-                                       "one fallback (40 ms, x3, 6 mm, Kanai-Tajimi seed 2: a start-up burst)")
 def test_default_osi_never_diverges_over_the_matrix(matrix_verdicts):
-    """96 cells x (osi, ats, model_based), lockstep: the default OSI ends every cell DONE without a fallback."""
+    """96 cells x (osi, ats, model_based), lockstep: the default OSI ends every cell DONE without a fallback
+    (measured 2026-12-18 with initial_lead on 84 cells: no fallback; from theta(0) = 0 one, a start-up burst)."""
     assert [v for v in matrix_verdicts if v["diverged"]] == []
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(4 * 3600)
-@pytest.mark.xfail(strict=True, reason="not met, measured 2026-12-18: accurate in 34 of 80 cells (the start-up from "
-                                       "theta = 0 at 2 mm, the 25-40 ms lags; docs/benchmarks.md 'Robustness matrix')")
+@pytest.mark.xfail(strict=True, reason="not met, measured 2026-12-18: accurate in 47 of 80 cells (2 mm and the "
+                                       "25-40 ms lags miss J2 <= max(1 %, floor + 0.5); docs/benchmarks.md "
+                                       "'Robustness matrix')")
 def test_default_osi_is_accurate_over_the_matrix(matrix_verdicts):
     """J2 <= 1 % and |J1| <= 0.5 ms, J2 <= floor + 0.5 pp where the floor is above 0.5 % (DESIGN §9)."""
     assert [(v["lag_ms"], v["stiffness_x"], v["amplitude_mm"], v["record"], v["osi_J2_pct"], v["osi_J1_ms"])
@@ -118,8 +118,8 @@ def test_default_osi_is_accurate_over_the_matrix(matrix_verdicts):
 
 @pytest.mark.slow
 @pytest.mark.timeout(4 * 3600)
-@pytest.mark.xfail(strict=True, reason="not met, measured 2026-12-18: best in 25 of 80 cells (docs/benchmarks.md "
-                                       "'Robustness matrix'); the default OSI loses its start-up from theta = 0")
+@pytest.mark.xfail(strict=True, reason="not met, measured 2026-12-18: best in 37 of 80 cells (docs/benchmarks.md "
+                                       "'Robustness matrix'; ATS or model-based win at 2 mm and at 40 ms)")
 def test_default_osi_is_the_best_in_90_percent_of_the_cells(matrix_verdicts):
     counted = [v for v in matrix_verdicts if not v["beyond_rig"]]
     assert sum(v["best"] for v in counted) >= 0.9 * len(counted)
