@@ -21,7 +21,7 @@ import numpy as np
 GATED = 0            # no update (state, missing samples in the window, or too little excitation)
 UPDATED = 1
 FALLBACK = 2         # updated, but |θ| above theta_max: ramp down, keep the last good blend
-FALLBACK_NOW = 3     # updated into a non-finite θ or trace: drop the compensation at once
+FALLBACK_NOW = 3     # updated into a non-finite θ or P: drop the compensation at once
 BAD_EQUATION = 4     # a non-finite or non-positive denominator or residual: no update, drop at once
 
 
@@ -87,29 +87,32 @@ def update(hist: np.ndarray, pos: int, D: int, nu: int, K: int, e_scaled: float,
         for j in range(npar):
             P[i, j] = (P[i, j] - gi * Pphi[j]) / lam
     tr = 0.0
+    finite = True  # θ and P; checked before the ratchet, which would hide an infinite trace
     for i in range(npar):
-        tr += P[i, i]
+        d = P[i, i]
+        tr += d
+        if not math.isfinite(d):
+            finite = False
         for j in range(i + 1, npar):
             m = (P[i, j] + P[j, i]) * 0.5
             P[i, j] = m
             P[j, i] = m
-    if tr > trace_max and tr > tr_old:  # ratchet: no growth above max(limit, min so far)
-        cap = max(trace_max, tr_old)
-        f = cap / tr
-        for i in range(npar):
-            for j in range(npar):
-                P[i, j] *= f
-        tr = cap
-    theta_ok = True
+            if not math.isfinite(m):
+                finite = False
     tmax = 0.0
     for i in range(npar):
         a = abs(theta[i])
         if not math.isfinite(a):
-            theta_ok = False
+            finite = False
         elif a > tmax:
             tmax = a
-    if not math.isfinite(tr) or not theta_ok:
+    if not finite:
         return FALLBACK_NOW
+    if tr > trace_max and tr > tr_old:  # ratchet: no growth above max(limit, min so far)
+        f = max(trace_max, tr_old) / tr
+        for i in range(npar):
+            for j in range(npar):
+                P[i, j] *= f
     if tmax > theta_max:
         return FALLBACK
     # Eq. (4): blend from the previous estimate to the new one over the next K sub-steps

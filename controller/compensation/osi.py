@@ -335,14 +335,17 @@ class OnlineSystemIdentification(Compensator):
         P /= self._lam
         np.add(P, P.T, out=tmp)
         np.multiply(tmp, 0.5, out=P)
+        self._updates += 1
+        # an overflow into θ or P drops the compensation at once; checked before the ratchet, which
+        # would scale an infinite trace back to a finite one and leave NaN in P
+        if not (np.isfinite(theta).all() and np.isfinite(P).all()):
+            self._enter_fallback(immediate=True)
+            return
         tr = float(np.trace(P))
         if tr > self._trace_max and tr > tr_old:  # ratchet: no growth above max(limit, min so far)
             P *= max(self._trace_max, tr_old) / tr
-            tr = max(self._trace_max, tr_old)
-        self._updates += 1
-        if not (math.isfinite(tr) and float(np.max(np.abs(theta))) <= p.theta_max):
-            self._enter_fallback(immediate=not math.isfinite(tr)
-                                 or not np.all(np.isfinite(theta)))
+        if float(np.max(np.abs(theta))) > p.theta_max:
+            self._enter_fallback(immediate=False)
             return
         # Eq. (4): blend from the previous estimate to the new one over the next K sub-steps
         np.subtract(self._theta, self._theta_prev, out=self._dtheta)
