@@ -148,3 +148,52 @@ def test_a_value_above_the_dbc_maximum_is_out_of_range(compiled):
                         is_extended_id=False)  # the data ID of counter 0
     assert msg.decode(frame.data, decode_choices=False)["disp_m"] == pytest.approx(0.6)
     assert ctrl.classify(frame, 0).kind == codec.OUT_OF_RANGE
+
+
+# ---------------------------------------------------------------- peek: looking without counting
+def _flagged(frame: can.Message) -> list[can.Message]:
+    """The same bytes as an extended-ID, FD, error or remote frame, and with a DLC that disagrees."""
+    kw = dict(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False, check=False)
+    return [can.Message(**{**kw, "is_extended_id": True}), can.Message(**kw, is_fd=True),
+            can.Message(**kw, is_error_frame=True), can.Message(**kw, is_remote_frame=True),
+            can.Message(**kw, dlc=max(0, len(frame.data) - 1))]
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("node", ["RTHS", "RIG"])
+@pytest.mark.parametrize("which", ["ours", "odd"])
+def test_peek_and_the_peekers_see_what_classify_would_use_and_count_nothing(which, node, compiled):
+    """``Link.peek`` (what the rig's session gate looks at first) returns the name and values of exactly
+    the frames ``classify`` finds intact (valid, after a resync), bit for bit, and None for every other
+    frame, including our frames with a flag or DLC no node of ours sends; each message's ``peeker``
+    returns those values as a tuple for its own message only. Neither counts or changes anything."""
+    db = DB if which == "ours" else ODD
+
+    @given(frames=_frames(db))
+    @SEQUENCES
+    def check(frames):
+        link, ref = Link(node, db, compiled=compiled), Link(node, db, compiled=False)
+        signals = {m.name: _rx_signals(m) for m in db.messages}
+        peekers = {name: link.peeker(name, sig) for name, sig in signals.items()}
+        before = link.stats.as_dict()
+        for pick, short, payload, how, counter, _dt in frames:
+            base = _make(db, pick, short, payload, how, counter)
+            for frame in (base, *_flagged(base)):
+                ref.resync()  # a first frame: an intact one is valid whatever came before
+                want = ref.classify(frame, 0)
+                seen = link.peek(frame)
+                if want.kind == codec.VALID:
+                    assert seen is not None and seen[0] == want.name, (want, frame)
+                    assert _bits(seen[1]) == _bits(want.values)
+                else:
+                    assert seen is None, (want.kind, frame)
+                for name, peek in peekers.items():
+                    got = peek(frame)
+                    if seen is None or seen[0] != name:
+                        assert got is None, (name, frame)
+                    else:
+                        assert type(got) is tuple
+                        assert _bits(dict(zip(signals[name], got))) == _bits({s: seen[1][s] for s in signals[name]})
+        assert link.stats.as_dict() == before
+
+    check()
