@@ -218,3 +218,13 @@ def test_a_sender_silent_for_exactly_resync_after_s_is_not_yet_stale(db, path):
     assert kind(0) == codec.VALID
     assert kind(500_000_000) == codec.COUNTER_REPEAT
     assert kind(1_000_000_001) == codec.VALID
+
+
+def test_last_tx_counter_is_the_counter_of_the_frame_sent_last():
+    """What the rig's frozen-counter fault repeats (rig_sim/frames_out.py): the alive counter in the
+    frame of that message sent last, through the wrap at 16."""
+    link = Link("RTHS")
+    for _ in range(20):
+        frame = link.encode("RTHS_Command", {"command_mode": 1, "valve_cmd_v": 0.0, "cycle_count": 1,
+                                             "session_id": 1})
+        assert link.last_tx_counter("RTHS_Command") == frame.data[1] & 0x0F
