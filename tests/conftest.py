@@ -35,6 +35,19 @@ def free_port() -> int:
 
 
 @pytest.fixture(autouse=True)
+def _environment_restored():
+    """What a test changes in os.environ ends with it. A CLI called in-process with --no-rt sets
+    RTHS_HUB_RT=0 for the hubs its command starts; left behind, it made every later test's hub run at
+    normal priority, and beside the load generator the two-process real-time tests then failed in a
+    fresh-clone CI (and passed when run alone)."""
+    saved = dict(os.environ)
+    yield
+    if dict(os.environ) != saved:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+@pytest.fixture(autouse=True)
 def private_hostbus(monkeypatch) -> Path:
     """Every test on its own host bus channel (the embedded default where vcan0 is missing), so tests
     running at the same time on one machine never hear each other's frames. A short path: an AF_UNIX

@@ -19,6 +19,7 @@ Each command has --help.
 """
 from __future__ import annotations
 
+import os
 import sys
 import textwrap
 
@@ -30,9 +31,19 @@ __all__ = ["PROG", "main"]
 
 def main(argv: list[str] | None = None) -> int:
     from controller.cli.parser import build_parser
+    from rths_common.link.hub import RT_ENV
 
     parser = build_parser(textwrap.dedent(__doc__.split("\n\n", 1)[1]) if __doc__ else None)
-    return cliutil.run_main(PROG, parser, argv, lambda args: args.func(args))
+    # --no-rt tells the hubs this command starts through the environment (cli.common.no_rt_hub); a
+    # main() called in-process (tests, a notebook) must not hand that to the commands after it
+    hub_rt_before = os.environ.get(RT_ENV)
+    try:
+        return cliutil.run_main(PROG, parser, argv, lambda args: args.func(args))
+    finally:
+        if hub_rt_before is None:
+            os.environ.pop(RT_ENV, None)
+        else:
+            os.environ[RT_ENV] = hub_rt_before
 
 
 if __name__ == "__main__":

@@ -13,7 +13,9 @@ def say(text: str) -> None:
 
 
 def no_rt_hub(args: argparse.Namespace) -> None:
-    """With --no-rt, a loopback hub this program starts runs at normal priority too."""
+    """With --no-rt, a loopback hub this program starts runs at normal priority too (the hub reads
+    RTHS_HUB_RT from the environment it inherits). ``rths`` restores the variable when the command
+    ends (controller/cli/__init__.py), so that a ``main()`` called in-process leaves no trace."""
     import os
 
     if getattr(args, "no_rt", False):

@@ -40,9 +40,13 @@ def test_rig_sim_help_names_no_rt_and_cpu(capsys):
     assert "--no-rt" in out and "--cpu" in out
 
 
-def test_check_machine_only_prints_facts_probe_and_verdict(capsys, keep_signal_handlers):
+def test_check_machine_only_prints_facts_probe_and_verdict(capsys, keep_signal_handlers, monkeypatch):
+    monkeypatch.delenv("RTHS_HUB_RT", raising=False)
     code = rths_cli.main(["check", "--no-bus", "--no-calibration", "--probe-duration", "0.2", "--no-rt",
                           "--json"])
+    # --no-rt reached the command's hubs through the environment, and ends with the command: an
+    # in-process main() left RTHS_HUB_RT=0 behind once, and every later hub ran at normal priority
+    assert "RTHS_HUB_RT" not in os.environ
     got = json.loads(capsys.readouterr().out)
     m = got["machine"]
     assert m["facts"]["kernel"] == os.uname().release
