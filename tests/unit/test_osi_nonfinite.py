@@ -28,7 +28,14 @@ BIG = 1.79e308  # finite; divided by λ = 0.98 it overflows
 
 @pytest.fixture(params=["numpy", "kernels", "compiled"])
 def make(request, monkeypatch):
-    """A factory of compensators on one code path."""
+    """A factory of compensators on one code path, restarting from the seed's theta(0) = 0 (the
+    registered default restarts from the lead of D, initial_lead; what is checked here is that the
+    restart happens at once, from the state the compensator was built to restart from)."""
+    factory = _make(request, monkeypatch)
+    return lambda **params: factory(**{"initial_lead": False, **params})
+
+
+def _make(request, monkeypatch):
     if request.param == "numpy":
         def build(**params):
             with jit.off():
