@@ -22,9 +22,11 @@ pytestmark = pytest.mark.integration
 
 # What these tests prove is who may drive the rig, not timing: the detectors a loaded machine trips
 # are relaxed. A CI run beside other jobs (load 12) stopped a run for 53 ms with no new feedback (a
-# 50-cycle timeout then ended it, the rig was free, and the second controller found no owner), and a
+# 50-cycle timeout then ended it, the rig was free, and the second controller found no owner), a
+# replayed log through the hub delayed the live run's feedback past the 100 ms age limit, and a
 # 160 ms stop reached the 10 mm tracking limit of this 10 mm sine; the 80 mm displacement limit stays.
-RELAXED = ("--set", "safety.feedback_timeout_cycles=400", "--set", "safety.max_tracking_error_m=0.05")
+RELAXED = ("--set", "safety.feedback_timeout_cycles=400", "--set", "safety.feedback_timeout_s=0.5",
+           "--set", "safety.max_tracking_error_m=0.05")
 
 
 def _controller(out: Path, *extra: str, timeout_s: float = 120) -> tuple[subprocess.CompletedProcess, dict]:
